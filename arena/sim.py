@@ -1,0 +1,373 @@
+"""The deterministic lockstep simulator: M vehicles at 800 Hz with mocap, the offboard controller
+and both radio channels modelled, on a virtual clock (ARCHITECTURE.md, principles 1-3).
+
+It runs the very functions the live fleet runs (vehicle.firmware, vehicle.plant, mocap.model,
+arena.offboard, channels.link); only the transport differs: here messages wait in small per-vehicle
+queues until their arrival step. Vehicles are independent, so the batch is split across cores with
+``prange`` and each vehicle carries its own random streams: the same seeds give the same bytes
+whatever the thread count.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from arena import offboard as ob
+from channels.link import LINK, transit
+from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure
+from vehicle import firmware, plant
+from vehicle.jit import jit
+from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, IDLE, MOTORS_OFF, OFFBOARD
+from vehicle.records import Field, RecordSpec
+from vehicle.rng import seed_state
+
+# fault kinds and triggers
+NO_FAULT, MOCAP_OUTAGE, OCCLUSION, COMMAND_LOSS, DATA_LOSS = 0, 1, 2, 3, 4
+FAULT_KINDS = ("none", "mocap_outage", "occlusion", "command_loss", "data_loss")
+AT_TIME, X_CROSSES = 0, 1
+TRIGGERS = ("time", "x_crosses")
+
+QUEUE = 16
+# recorded columns (every rec_every steps)
+REC_FIELDS = (
+    "t", "x", "y", "z", "vx", "vy", "vz", "phase",
+    "x_hat", "y_hat", "z_hat", "vx_hat", "vy_hat", "vz_hat",
+    "theta", "phi", "theta_hat", "phi_hat",
+)  # fmt: skip
+NREC = len(REC_FIELDS)
+
+SIM = RecordSpec(
+    "sim",
+    [
+        Field("q_cmd", 0.0, shape=(QUEUE, 7), doc="(arrival step, seq, c, p, q, r, mocap_ok)"),
+        Field("q_upd", 0.0, shape=(QUEUE, 12), doc="(arrival step, seq, x..psi, stationary)"),
+        Field("q_frame", 0.0, shape=(QUEUE, 9), doc="(arrival step, capture t, pose)"),
+        Field("fault_kind", 0, "i8"),
+        Field("trigger", 0, "i8"),
+        Field("trigger_value", 0.0),
+        Field("not_before", 0.0, doc="earliest fault onset, s"),
+        Field("duration", math.inf, doc="fault duration, s (inf: never clears)"),
+        Field("corrupt_theta", 0.0, doc="added to theta_hat at onset, rad"),
+        Field("corrupt_vx", 0.0, doc="added to v_hat_x at onset, m/s"),
+        Field("fault_on", False, "?"),
+        Field("t_onset", math.nan),
+        Field("onset_pos", 0.0, shape=(3,)),
+        Field("onset_speed", math.nan),
+        Field("speed_after_hover", math.nan),
+        Field("max_drift", 0.0),
+        Field("phase_time", 0.0, shape=(5,)),
+        Field("t_end", 10.0, doc="stop time, s"),
+        Field("t_after", 1.0, doc="keep running this long after landing, s"),
+        Field("done", False, "?"),
+        Field("t_done", math.nan),
+        Field("k", 0, "i8", doc="next step index"),
+    ],
+)
+
+
+@dataclass
+class Batch:
+    """All records of M simulated vehicles (each field an array with leading axis M)."""
+
+    ps: np.ndarray
+    pp: np.ndarray
+    fw: np.ndarray
+    fp: np.ndarray
+    ms: np.ndarray
+    mp: np.ndarray
+    os: np.ndarray
+    op: np.ndarray
+    mission: np.ndarray
+    link_cmd: np.ndarray
+    link_data: np.ndarray
+    link_mocap: np.ndarray
+    sim: np.ndarray
+
+    @property
+    def m(self) -> int:
+        return len(self.ps)
+
+
+def new_batch(m: int, seeds: np.ndarray | int = 0) -> Batch:
+    """M vehicles hovering at 1 m under offboard control, every parameter at its default.
+
+    Callers then edit fields (error model, mission, faults) before :func:`prepare`.
+    """
+    seeds = np.broadcast_to(np.asarray(seeds, dtype=np.int64), (m,))
+    b = Batch(
+        ps=plant.hover_state(m, 1.0),
+        pp=plant.PLANT_PARAMS.new(m),
+        fw=firmware.FIRMWARE_STATE.new(m),
+        fp=firmware.FIRMWARE_PARAMS.new(m),
+        ms=MOCAP_STATE.new(m),
+        mp=MOCAP_PARAMS.new(m),
+        os=ob.OFFBOARD_STATE.new(m),
+        op=ob.OFFBOARD_PARAMS.new(m),
+        mission=ob.MISSION.new(m),
+        link_cmd=LINK.new(m, delay=0.005),
+        link_data=LINK.new(m, delay=0.01625),
+        link_mocap=LINK.new(m, delay=0.010),
+        sim=SIM.new(m),
+    )
+    for i, s in enumerate(seeds):
+        b.ps["rng"][i] = seed_state(int(s), 1)
+        b.ms["rng"][i] = seed_state(int(s), 2)
+        b.link_cmd["rng"][i] = seed_state(int(s), 3)
+        b.link_data["rng"][i] = seed_state(int(s), 4)
+        b.link_mocap["rng"][i] = seed_state(int(s), 5)
+    b.fw["phase"] = OFFBOARD
+    b.fw["poweron_cal_done"] = True
+    b.fp["auto_calibrate"] = False
+    for q in ("q_cmd", "q_upd", "q_frame"):
+        b.sim[q][:, :, 0] = -1.0
+    return b
+
+
+def prepare(b: Batch, speed: np.ndarray | float = 0.0) -> None:
+    """Put every vehicle in steady flight: at its mission's start, moving at the mission velocity
+    with the trim attitude that balances drag, the onboard and offboard estimates converged.
+    """
+    for i in range(b.m):
+        mi = b.mission[i]
+        v = np.array(mi["v"], dtype=float)
+        p0 = np.array(mi["p0"], dtype=float)
+        b.ps["pos"][i] = p0
+        b.ps["vel"][i] = v
+        theta, phi, c = _trim(b.pp[i], v)
+        qw, qx, qy, qz = _euler_quat(0.0, theta, phi)
+        b.ps["quat"][i] = (qw, qx, qy, qz)
+        f = b.pp["m_B"][i] * c / 4.0
+        b.ps["f"][i] = f
+        fw = b.fw[i]
+        fw["theta_hat"], fw["phi_hat"] = theta, phi
+        fw["v_hat"] = v
+        fw["pos_hat"] = p0
+        fw["t_update"] = 0.0
+        fw["t_cmd"] = 0.0
+        fw["cmd_c"] = c
+        fw["cmd_mocap_ok"] = True
+        fw["z_meas"] = p0[2]
+        os = b.os[i]
+        os["pos"], os["vel"] = p0, v
+        os["quat"] = (qw, qx, qy, qz)
+        os["theta"], os["phi"] = theta, phi
+        os["n_frames"] = 1000
+        os["t_frame"] = 0.0
+        os["t_frame_rx"] = 0.0
+        os["last_c"] = c
+
+
+def _trim(pp, v: np.ndarray) -> tuple[float, float, float]:
+    """Pitch, roll and c for unaccelerated flight at velocity v (drag balanced by tilt)."""
+    g = float(pp["g"])
+    theta = phi = 0.0
+    c = g
+    for _ in range(50):
+        # airspeed in the body frame at this attitude (small yaw = 0)
+        cth, sth, cph, sph = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
+        R = np.array([[cth, sth * sph, sth * cph], [0.0, cph, -sph], [-sth, cth * sph, cth * cph]])
+        a = v - np.array(pp["wind"], dtype=float)
+        ub, vb, wb = R.T @ a
+        d = np.array(
+            [
+                -pp["rotor_drag"] * ub - pp["frame_drag_xy"] * ub * abs(ub),
+                -pp["rotor_drag"] * vb - pp["frame_drag_xy"] * vb * abs(vb),
+                -pp["rotor_drag_z"] * wb - pp["frame_drag_z"] * wb * abs(wb),
+            ]
+        )
+        need = -(R @ d) + np.array([0.0, 0.0, g])  # thrust vector that cancels drag and gravity
+        c = float(np.linalg.norm(need))
+        theta = math.atan2(need[0], math.hypot(need[1], need[2]))
+        phi = math.atan2(-need[1], need[2])
+    return theta, phi, c
+
+
+def _euler_quat(psi: float, theta: float, phi: float):
+    from vehicle.rotation import euler_to_quat
+
+    return euler_to_quat(psi, theta, phi)
+
+
+def run(b: Batch, t_end: float, rec_every: int = 0) -> np.ndarray:
+    """Step every vehicle to t_end (or until done); return the recording (M, n, NREC)."""
+    b.sim["t_end"] = t_end
+    dt = float(b.fp["dt"][0])
+    n_steps = int(round(t_end / dt))
+    n_rec = n_steps // rec_every + 1 if rec_every > 0 else 1
+    rec = np.full((b.m, n_rec, NREC), np.nan, dtype=np.float32)
+    _run(
+        b.ps, b.pp, b.fw, b.fp, b.ms, b.mp, b.os, b.op, b.mission,
+        b.link_cmd, b.link_data, b.link_mocap, b.sim, n_steps, rec_every, rec,
+    )  # fmt: skip
+    return rec if rec_every > 0 else rec[:, :0]
+
+
+@jit(parallel=True)
+def _run(ps, pp, fw, fp, ms, mp, os, op, mission, lc, ld, lm, sim, n_steps, rec_every, rec):
+    for i in nb.prange(ps.shape[0]):
+        _run_one(
+            ps[i], pp[i], fw[i], fp[i], ms[i], mp[i], os[i], op[i], mission[i],
+            lc[i], ld[i], lm[i], sim[i], n_steps, rec_every, rec[i],
+        )  # fmt: skip
+
+
+@jit
+def _run_one(ps, pp, fw, fp, ms, mp, os, op, mi, lc, ld, lm, sm, n_steps, rec_every, rec):
+    dt = fp.dt
+    frame = np.empty(7)
+    upd = np.empty(10)
+    cmd = np.empty(5)
+    mocap_period = max(1, int(round(1.0 / (mp.rate_hz * dt))))
+    k = sm.k
+    while k < n_steps and not sm.done:
+        t = k * dt
+        _faults(ps, fw, ms, lc, ld, sm, t)
+        # motion capture frame grab, then its trip to the ground station
+        if k % mocap_period == 0 and measure(ms, mp, ps.pos, ps.quat, frame):
+            d = transit(lm)
+            if d >= 0.0:
+                row = _slot(sm.q_frame)
+                row[0] = k + round(d / dt)
+                row[1] = t
+                for j in range(7):
+                    row[2 + j] = frame[j]
+        # the ground station: frames in, updates and commands out
+        for j in range(QUEUE):
+            row = sm.q_frame[j]
+            if row[0] >= 0 and row[0] <= k:
+                for c in range(7):
+                    frame[c] = row[2 + c]
+                row[0] = -1.0
+                if ob.frame_received(os, op, frame, row[1], t, upd):
+                    d = transit(ld)
+                    if d >= 0.0:
+                        u = _slot(sm.q_upd)
+                        u[0] = k + round(d / dt)
+                        u[1] = os.upd_seq
+                        for c in range(10):
+                            u[2 + c] = upd[c]
+        if ob.command_due(os, op, mi, t, cmd):
+            d = transit(lc)
+            if d >= 0.0:
+                u = _slot(sm.q_cmd)
+                u[0] = k + round(d / dt)
+                u[1] = os.cmd_seq
+                for c in range(5):
+                    u[2 + c] = cmd[c]
+        # the vehicle: messages in, one firmware step, one plant step
+        for j in range(QUEUE):
+            u = sm.q_cmd[j]
+            if u[0] >= 0 and u[0] <= k:
+                firmware.receive_command(fw, fp, int(u[1]), u[2], u[3], u[4], u[5], u[6] > 0.5, t)
+                u[0] = -1.0
+            u = sm.q_upd[j]
+            if u[0] >= 0 and u[0] <= k:
+                firmware.receive_update(
+                    fw, fp, int(u[1]), u[2], u[3], u[4], u[5], u[6], u[7], u[8], u[9], u[10],
+                    u[11] > 0.5, t,
+                )  # fmt: skip
+                u[0] = -1.0
+        before = fw.phase
+        firmware.step(fw, fp, ps.gyro, t)
+        plant.step(ps, pp, fw.f_cmd, t, dt)
+        _metrics(ps, fw, sm, before, t, dt)
+        if rec_every > 0 and k % rec_every == 0:
+            _record(rec[k // rec_every], ps, fw, t)
+        k += 1
+    sm.k = k
+
+
+@jit
+def _slot(q):
+    """A free row of a queue (the oldest is overwritten if all are in flight)."""
+    best = 0
+    for j in range(q.shape[0]):
+        if q[j, 0] < 0:
+            return q[j]
+        if q[j, 0] < q[best, 0]:
+            best = j
+    return q[best]
+
+
+@jit
+def _faults(ps, fw, ms, lc, ld, sm, t: float) -> None:
+    if sm.fault_kind == NO_FAULT:
+        return
+    if not sm.fault_on and math.isnan(sm.t_onset):
+        fire = t >= sm.not_before and (
+            (sm.trigger == AT_TIME and t >= sm.trigger_value)
+            or (sm.trigger == X_CROSSES and ps.pos[0] >= sm.trigger_value)
+        )
+        if fire:
+            sm.fault_on = True
+            sm.t_onset = t
+            for j in range(3):
+                sm.onset_pos[j] = ps.pos[j]
+            sm.onset_speed = math.sqrt(ps.vel[0] ** 2 + ps.vel[1] ** 2 + ps.vel[2] ** 2)
+            fw.theta_hat += sm.corrupt_theta
+            fw.v_hat[0] += sm.corrupt_vx
+            _set_fault(ms, lc, ld, sm.fault_kind, True)
+    elif sm.fault_on and t - sm.t_onset >= sm.duration:
+        sm.fault_on = False
+        _set_fault(ms, lc, ld, sm.fault_kind, False)
+
+
+@jit
+def _set_fault(ms, lc, ld, kind: int, on: bool) -> None:
+    if kind == MOCAP_OUTAGE:
+        ms.outage = on
+    elif kind == OCCLUSION:
+        ms.visible = not on
+    elif kind == COMMAND_LOSS:
+        lc.down = on
+    elif kind == DATA_LOSS:
+        ld.down = on
+
+
+@jit
+def _metrics(ps, fw, sm, before: int, t: float, dt: float) -> None:
+    if math.isnan(sm.t_onset):
+        if t + dt >= sm.t_end:
+            sm.done = True
+        return
+    sm.phase_time[fw.phase] += dt
+    dx = ps.pos[0] - sm.onset_pos[0]
+    dy = ps.pos[1] - sm.onset_pos[1]
+    sm.max_drift = max(sm.max_drift, math.sqrt(dx * dx + dy * dy))
+    if before == EMERGENCY_HOVER and fw.phase == CRASH_LANDING and not ps.impacted:
+        sm.speed_after_hover = math.sqrt(ps.vel[0] ** 2 + ps.vel[1] ** 2 + ps.vel[2] ** 2)
+    resting = ps.on_floor and (fw.phase == IDLE or fw.phase == MOTORS_OFF)
+    if resting and math.isnan(sm.t_done):
+        sm.t_done = t
+    if not resting:
+        sm.t_done = math.nan
+    if (not math.isnan(sm.t_done) and t - sm.t_done >= sm.t_after) or t + dt >= sm.t_end:
+        sm.done = True
+
+
+@jit
+def _record(r, ps, fw, t: float) -> None:
+    r[0] = t
+    r[1] = ps.pos[0]
+    r[2] = ps.pos[1]
+    r[3] = ps.pos[2]
+    r[4] = ps.vel[0]
+    r[5] = ps.vel[1]
+    r[6] = ps.vel[2]
+    r[7] = fw.phase
+    r[8] = fw.pos_hat[0]
+    r[9] = fw.pos_hat[1]
+    r[10] = fw.pos_hat[2]
+    c, s = math.cos(fw.psi_hat), math.sin(fw.psi_hat)
+    r[11] = c * fw.v_hat[0] - s * fw.v_hat[1]
+    r[12] = s * fw.v_hat[0] + c * fw.v_hat[1]
+    r[13] = fw.v_hat[2]
+    qw, qx, qy, qz = ps.quat[0], ps.quat[1], ps.quat[2], ps.quat[3]
+    r[14] = math.asin(min(1.0, max(-1.0, 2.0 * (qw * qy - qx * qz))))
+    r[15] = math.atan2(2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy))
+    r[16] = fw.theta_hat
+    r[17] = fw.phi_hat

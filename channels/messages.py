@@ -1,0 +1,185 @@
+"""Typed, versioned messages: the payloads of every arrow in the arena loop.
+
+The lockstep simulator moves the same fields in arrays; the Zenoh transport carries these Structs
+msgpack-encoded. Every Struct carries ``schema`` so a peer built from another version is refused
+rather than misread (ARCHITECTURE.md, principle 5). Decoding validates types and ranges; values that
+msgspec cannot bound (NaN, inf) are refused by :func:`finite` before anything is applied.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated
+
+import msgspec
+
+SCHEMA = 1
+"""Bump when a field changes meaning; decoders refuse any other value."""
+
+Seq = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+Id = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")]
+Schema = Annotated[int, msgspec.Meta(ge=SCHEMA, le=SCHEMA)]
+
+# Physical bounds used both here and by the firmware's own input checks.
+MAX_THRUST = 100.0  # m/s^2, mass-normalised collective thrust c
+MAX_RATE = 50.0  # rad/s, commanded body rate
+MAX_SPEED = 50.0  # m/s
+MAX_ANGLE = math.pi  # rad
+MAX_POSITION = 1000.0  # m
+
+Thrust = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_THRUST)]
+Rate = Annotated[float, msgspec.Meta(ge=-MAX_RATE, le=MAX_RATE)]
+Speed = Annotated[float, msgspec.Meta(ge=-MAX_SPEED, le=MAX_SPEED)]
+Angle = Annotated[float, msgspec.Meta(ge=-MAX_ANGLE, le=MAX_ANGLE)]
+Position = Annotated[float, msgspec.Meta(ge=-MAX_POSITION, le=MAX_POSITION)]
+
+
+class Command(msgspec.Struct, frozen=True, tag="cmd"):
+    """Command channel, offboard -> vehicle, ~60 Hz (Section II-C): desired c and body rates.
+
+    ``mocap_ok`` is the explicit flag of Section IV-C: False means the ground station has stopped
+    receiving motion-capture data for this vehicle, so the firmware must take over.
+    """
+
+    seq: Seq
+    c: Thrust
+    p: Rate
+    q: Rate
+    r: Rate
+    mocap_ok: bool
+    sent_ns: int = 0  # sender's clock, for latency measurement only; never used for control
+    schema: Schema = SCHEMA
+
+
+class StateUpdate(msgspec.Struct, frozen=True, tag="update"):
+    """Data channel, offboard -> vehicle, 10 Hz: the offboard estimate N steps old (eqs 21-22).
+
+    Velocities are in the yawed frame Y of eq (12); angles are the Euler angles of eqs (8)-(10).
+    """
+
+    seq: Seq
+    x: Position
+    y: Position
+    z: Position
+    vx: Speed
+    vy: Speed
+    vz: Speed
+    phi: Angle
+    theta: Angle
+    psi: Angle
+    stationary: bool = False  # mocap sees a stationary hover: the vehicle may calibrate (Sec. V-B)
+    schema: Schema = SCHEMA
+
+
+class MocapPose(msgspec.Struct, frozen=True, tag="pose"):
+    """Motion capture, 200 Hz: position (m) and attitude quaternion (w, x, y, z) of one vehicle."""
+
+    seq: Seq
+    t: float  # capture time on the mocap service's clock, s
+    x: Position
+    y: Position
+    z: Position
+    qw: float
+    qx: float
+    qy: float
+    qz: float
+    schema: Schema = SCHEMA
+
+
+class Truth(msgspec.Struct, frozen=True, tag="truth"):
+    """Simulation only: the plant's true pose, vehicle -> mocap service."""
+
+    seq: Seq
+    t: float
+    x: Position
+    y: Position
+    z: Position
+    qw: float
+    qx: float
+    qy: float
+    qz: float
+    vx: Speed = 0.0
+    vy: Speed = 0.0
+    vz: Speed = 0.0
+    schema: Schema = SCHEMA
+
+
+class Transition(msgspec.Struct, frozen=True):
+    """One supervisor transition of Fig. 4: when, from which phase, to which, and why."""
+
+    t: float
+    src: str
+    dst: str
+    reason: str
+
+
+class Telemetry(msgspec.Struct, frozen=True, tag="telemetry"):
+    """Vehicle -> anyone, >= 30 Hz: what the firmware is doing and how healthy its links are."""
+
+    seq: Seq
+    id: Id
+    t: float  # vehicle's own clock since start, s
+    phase: str
+    reason: str
+    # onboard estimate (world frame position, yawed-frame velocity, Euler angles)
+    x: float
+    y: float
+    z: float
+    vx: float
+    vy: float
+    vz: float
+    phi: float
+    theta: float
+    psi: float
+    cmd_age: float  # s since the last accepted command; inf before the first
+    update_age: float  # s since the last accepted state update; inf before the first
+    mocap_ok: bool
+    rejected_cmd: int
+    rejected_update: int
+    rejected_decode: int
+    stale_cmd: int
+    steps: int
+    late_steps: int
+    cmd_latency_ms: float = float("nan")  # last command's publish-to-use latency, if clocks agree
+    transitions: list[Transition] = []  # most recent transitions, newest last
+    schema: Schema = SCHEMA
+
+
+Message = Command | StateUpdate | MocapPose | Truth | Telemetry
+
+
+def finite(msg: msgspec.Struct) -> bool:
+    """True when every float field is finite: msgspec's range checks pass NaN through."""
+    for name in msg.__struct_fields__:
+        v = getattr(msg, name)
+        if isinstance(v, float) and not math.isfinite(v) and name not in _MAY_BE_INF:
+            return False
+    return True
+
+
+_MAY_BE_INF = frozenset({"cmd_age", "update_age", "cmd_latency_ms"})
+
+_decoders: dict[type, msgspec.msgpack.Decoder] = {}
+_encoder = msgspec.msgpack.Encoder()
+
+
+class RejectedMessage(ValueError):
+    """Raised by :func:`decode` for any payload that must not be applied."""
+
+
+def encode(msg: msgspec.Struct) -> bytes:
+    return _encoder.encode(msg)
+
+
+def decode(payload: bytes, kind: type[msgspec.Struct]):
+    """Decode and validate one payload; raise :class:`RejectedMessage` on anything suspicious."""
+    dec = _decoders.get(kind)
+    if dec is None:
+        dec = _decoders[kind] = msgspec.msgpack.Decoder(kind)
+    try:
+        msg = dec.decode(payload)
+    except (msgspec.DecodeError, msgspec.ValidationError) as exc:
+        raise RejectedMessage(str(exc)) from None
+    if not finite(msg):
+        raise RejectedMessage("non-finite value")
+    return msg

@@ -1,0 +1,1 @@
+"""Motion capture: the model (noise, occlusion, outage) and, in the live arena, its service."""
