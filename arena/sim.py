@@ -127,9 +127,10 @@ def new_batch(m: int, seeds: np.ndarray | int = 0) -> Batch:
     return b
 
 
-def prepare(b: Batch, speed: np.ndarray | float = 0.0) -> None:
+def prepare(b: Batch) -> None:
     """Put every vehicle in steady flight: at its mission's start, moving at the mission velocity
-    with the trim attitude that balances drag, the onboard and offboard estimates converged.
+    with the trim attitude that balances drag, the onboard and offboard estimates converged and the
+    offboard integrators holding what the feed-forward misses (inflow, drag-model mismatch).
     """
     for i in range(b.m):
         mi = b.mission[i]
@@ -137,18 +138,20 @@ def prepare(b: Batch, speed: np.ndarray | float = 0.0) -> None:
         p0 = np.array(mi["p0"], dtype=float)
         b.ps["pos"][i] = p0
         b.ps["vel"][i] = v
-        theta, phi, c = _trim(b.pp[i], v)
+        theta, phi, c, inflow = _trim(b.pp[i], v)
         qw, qx, qy, qz = _euler_quat(0.0, theta, phi)
         b.ps["quat"][i] = (qw, qx, qy, qz)
-        f = b.pp["m_B"][i] * c / 4.0
-        b.ps["f"][i] = f
+        c_cmd = c / inflow  # what must be commanded for the rotors to produce c
+        b.ps["f"][i] = b.pp["m_B"][i] * c / 4.0 * np.asarray(b.pp["gamma"][i]) / np.mean(
+            b.pp["gamma"][i]
+        )
         fw = b.fw[i]
         fw["theta_hat"], fw["phi_hat"] = theta, phi
         fw["v_hat"] = v
         fw["pos_hat"] = p0
         fw["t_update"] = 0.0
         fw["t_cmd"] = 0.0
-        fw["cmd_c"] = c
+        fw["cmd_c"] = c_cmd
         fw["cmd_mocap_ok"] = True
         fw["z_meas"] = p0[2]
         os = b.os[i]
@@ -158,18 +161,35 @@ def prepare(b: Batch, speed: np.ndarray | float = 0.0) -> None:
         os["n_frames"] = 1000
         os["t_frame"] = 0.0
         os["t_frame_rx"] = 0.0
-        os["last_c"] = c
+        os["last_c"] = c_cmd
+        # integrators: the controller's thrust vector at zero error must be c_cmd along b3
+        op = b.op[i]
+        b3 = np.array(
+            [
+                2 * (qx * qz + qw * qy),
+                2 * (qy * qz - qw * qx),
+                1 - 2 * (qx * qx + qy * qy),
+            ]
+        )
+        ff = float(op["drag_lin"]) * v + float(op["drag_quad"]) * v * np.abs(v)
+        need = c_cmd * b3 - ff - np.array([0.0, 0.0, float(op["g"])])
+        ki = np.asarray(op["ki"], dtype=float)
+        lim = float(op["i_limit"])
+        os["integral"] = np.clip(np.where(ki > 0, need / np.where(ki > 0, ki, 1.0), 0.0), -lim, lim)
 
 
-def _trim(pp, v: np.ndarray) -> tuple[float, float, float]:
-    """Pitch, roll and c for unaccelerated flight at velocity v (drag balanced by tilt)."""
+def _trim(pp, v: np.ndarray) -> tuple[float, float, float, float]:
+    """Pitch, roll, produced c and the inflow thrust factor for unaccelerated flight at v."""
     g = float(pp["g"])
     theta = phi = 0.0
     c = g
+    inflow = 1.0
     for _ in range(50):
-        # airspeed in the body frame at this attitude (small yaw = 0)
+        # airspeed in the body frame at this attitude (yaw = 0)
         cth, sth, cph, sph = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
-        R = np.array([[cth, sth * sph, sth * cph], [0.0, cph, -sph], [-sth, cth * sph, cth * cph]])
+        R = np.array(
+            [[cth, sth * sph, sth * cph], [0.0, cph, -sph], [-sth, cth * sph, cth * cph]]
+        )
         a = v - np.array(pp["wind"], dtype=float)
         ub, vb, wb = R.T @ a
         d = np.array(
@@ -183,7 +203,8 @@ def _trim(pp, v: np.ndarray) -> tuple[float, float, float]:
         c = float(np.linalg.norm(need))
         theta = math.atan2(need[0], math.hypot(need[1], need[2]))
         phi = math.atan2(-need[1], need[2])
-    return theta, phi, c
+        inflow = min(1.5, max(0.5, 1.0 - float(pp["inflow_gain"]) * wb))
+    return theta, phi, c, inflow
 
 
 def _euler_quat(psi: float, theta: float, phi: float):
