@@ -1,0 +1,1 @@
+"""Messages, key expressions, the Zenoh session factory, link models and fault injection."""
