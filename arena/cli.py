@@ -51,4 +51,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m arena.cli` runs this file as __main__: use the package module so that the
+    # UsageError subcommands raise is the one main() catches
+    from arena import cli
+
+    sys.exit(cli.main())

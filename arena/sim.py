@@ -142,8 +142,8 @@ def prepare(b: Batch) -> None:
         qw, qx, qy, qz = _euler_quat(0.0, theta, phi)
         b.ps["quat"][i] = (qw, qx, qy, qz)
         c_cmd = c / inflow  # what must be commanded for the rotors to produce c
-        b.ps["f"][i] = b.pp["m_B"][i] * c / 4.0 * np.asarray(b.pp["gamma"][i]) / np.mean(
-            b.pp["gamma"][i]
+        b.ps["f"][i] = (
+            b.pp["m_B"][i] * c / 4.0 * np.asarray(b.pp["gamma"][i]) / np.mean(b.pp["gamma"][i])
         )
         fw = b.fw[i]
         fw["theta_hat"], fw["phi_hat"] = theta, phi
@@ -187,9 +187,7 @@ def _trim(pp, v: np.ndarray) -> tuple[float, float, float, float]:
     for _ in range(50):
         # airspeed in the body frame at this attitude (yaw = 0)
         cth, sth, cph, sph = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
-        R = np.array(
-            [[cth, sth * sph, sth * cph], [0.0, cph, -sph], [-sth, cth * sph, cth * cph]]
-        )
+        R = np.array([[cth, sth * sph, sth * cph], [0.0, cph, -sph], [-sth, cth * sph, cth * cph]])
         a = v - np.array(pp["wind"], dtype=float)
         ub, vb, wb = R.T @ a
         d = np.array(
@@ -213,17 +211,33 @@ def _euler_quat(psi: float, theta: float, phi: float):
     return euler_to_quat(psi, theta, phi)
 
 
+def recording(b: Batch, t_end: float, rec_every: int) -> np.ndarray:
+    """An empty (NaN) recording buffer (M, n, NREC) for a run to t_end sampled every rec_every."""
+    n_steps = int(round(t_end / float(b.fp["dt"][0])))
+    n_rec = n_steps // rec_every + 1 if rec_every > 0 else 1
+    return np.full((b.m, n_rec, NREC), np.nan, dtype=np.float32)
+
+
+def advance(b: Batch, until_step: int, rec_every: int = 0, rec: np.ndarray | None = None) -> None:
+    """Step every vehicle from where it stands to step index ``until_step`` (or until done).
+
+    Resumable: calling it in chunks gives the same bytes as one call, since each vehicle carries
+    its own step index and random streams. ``rec`` comes from :func:`recording`.
+    """
+    if rec is None:
+        rec = np.full((b.m, 1, NREC), np.nan, dtype=np.float32)
+        rec_every = 0
+    _run(
+        b.ps, b.pp, b.fw, b.fp, b.ms, b.mp, b.os, b.op, b.mission,
+        b.link_cmd, b.link_data, b.link_mocap, b.sim, until_step, rec_every, rec,
+    )  # fmt: skip
+
+
 def run(b: Batch, t_end: float, rec_every: int = 0) -> np.ndarray:
     """Step every vehicle to t_end (or until done); return the recording (M, n, NREC)."""
     b.sim["t_end"] = t_end
-    dt = float(b.fp["dt"][0])
-    n_steps = int(round(t_end / dt))
-    n_rec = n_steps // rec_every + 1 if rec_every > 0 else 1
-    rec = np.full((b.m, n_rec, NREC), np.nan, dtype=np.float32)
-    _run(
-        b.ps, b.pp, b.fw, b.fp, b.ms, b.mp, b.os, b.op, b.mission,
-        b.link_cmd, b.link_data, b.link_mocap, b.sim, n_steps, rec_every, rec,
-    )  # fmt: skip
+    rec = recording(b, t_end, rec_every)
+    advance(b, int(round(t_end / float(b.fp["dt"][0]))), rec_every, rec)
     return rec if rec_every > 0 else rec[:, :0]
 
 
@@ -329,8 +343,13 @@ def _faults(ps, fw, ms, lc, ld, sm, t: float) -> None:
             for j in range(3):
                 sm.onset_pos[j] = ps.pos[j]
             sm.onset_speed = math.sqrt(ps.vel[0] ** 2 + ps.vel[1] ** 2 + ps.vel[2] ** 2)
-            fw.theta_hat += sm.corrupt_theta
-            fw.v_hat[0] += sm.corrupt_vx
+            if sm.corrupt_theta != 0.0 or sm.corrupt_vx != 0.0:
+                # a bad estimate at onset: drop updates still in flight, which would repair it
+                # before the entry gate looks at it
+                fw.theta_hat += sm.corrupt_theta
+                fw.v_hat[0] += sm.corrupt_vx
+                for j in range(QUEUE):
+                    sm.q_upd[j, 0] = -1.0
             _set_fault(ms, lc, ld, sm.fault_kind, True)
     elif sm.fault_on and t - sm.t_onset >= sm.duration:
         sm.fault_on = False

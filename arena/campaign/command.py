@@ -1,0 +1,134 @@
+"""`arena campaign run FILE --out DIR [--backend sim] [--seed N] [--ideal-too] [--quiet]`
+
+Writes DIR/trials.csv, DIR/summary.json, DIR/comparison.md and DIR/fig5.png (each atomically),
+prints the comparison table on stdout and a progress bar on stderr (on a terminal, unless
+--quiet). A bad file or argument exits 2 with one line naming it.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import msgspec
+
+from arena.atomic import atomic_write
+from arena.cli import UsageError
+
+OUTPUTS = ("trials.csv", "summary.json", "comparison.md", "fig5.png")
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "campaign",
+        help="fault-injection campaigns (the paper's Fig. 5 first)",
+        description="Fault-injection campaigns described by TOML files (see campaigns/).",
+    )
+    csub = p.add_subparsers(dest="campaign_command", required=True, metavar="{run}")
+    r = csub.add_parser(
+        "run",
+        help="run a campaign file and write its results",
+        description="Run every trial of every case of FILE as one simulator batch and write "
+        + ", ".join(f"DIR/{o}" for o in OUTPUTS)
+        + ".",
+    )
+    r.add_argument(
+        "file", metavar="FILE", help="campaign TOML file, e.g. campaigns/paper_fig5.toml"
+    )
+    r.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
+    r.add_argument(
+        "--backend", choices=("sim",), default="sim", help="where to fly: the lockstep simulator"
+    )
+    r.add_argument("--seed", type=int, metavar="N", help="override the file's seed")
+    r.add_argument(
+        "--ideal-too",
+        action="store_true",
+        help="also fly every trial on the paper's ideal vehicle (as ideal_too = true)",
+    )
+    r.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    r.set_defaults(func=run_command)
+
+
+class ProgressBar:
+    """A one-line stderr bar, redrawn at most 20 times a second."""
+
+    def __init__(self, label: str, total_s: float, stream=None, width: int = 30):
+        self.label, self.total, self.width = label, total_s, width
+        self.stream = stream or sys.stderr
+        self.t0 = time.perf_counter()
+        self.last = -1.0
+
+    def __call__(self, frac: float) -> None:
+        now = time.perf_counter()
+        if frac < 1.0 and now - self.last < 0.05:
+            return
+        self.last = now
+        n = int(round(self.width * frac))
+        self.stream.write(
+            f"\r{self.label} [{'#' * n}{'.' * (self.width - n)}] {100 * frac:3.0f}%  "
+            f"{frac * self.total:4.1f}/{self.total:g} s simulated, {now - self.t0:4.1f} s"
+        )
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+def _out_dir(path: str) -> Path:
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {path}: exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(f"--out {path}: cannot create: {exc.strerror or exc}") from None
+    return out
+
+
+def run_command(args) -> int:
+    from arena.campaign import compare, fig5, metrics, runner, spec
+
+    t_start = time.perf_counter()
+    c = spec.load(args.file)
+    if args.seed is not None:
+        if not 0 <= args.seed <= 2**63 - 1:
+            raise UsageError(f"--seed {args.seed}: must be in [0, 2**63 - 1]")
+        c = msgspec.structs.replace(c, seed=args.seed)
+    out = _out_dir(args.out)
+    ideal_too = bool(args.ideal_too or c.ideal_too)
+    if ideal_too and not c.ideal_too:
+        c = msgspec.structs.replace(c, ideal_too=True)
+
+    bar = None
+    if not args.quiet and sys.stderr.isatty():
+        n = sum(c.trials_of(k) for k in c.case) * (2 if ideal_too else 1)
+        bar = ProgressBar(f"{c.name}: {n} trials", c.duration)
+    try:
+        result = runner.run(c, ideal_too, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    t_metrics = time.perf_counter()
+    rows = metrics.trial_rows(result)
+    summary = metrics.summarize(result, rows, source=str(args.file))
+    table = compare.markdown(summary)
+    metrics.write_trials_csv(out / "trials.csv", rows)
+    metrics.write_summary_json(out / "summary.json", summary)
+    with atomic_write(out / "comparison.md") as f:
+        f.write(table)
+    t_fig = time.perf_counter()
+    fig5.write(out / "fig5.png", result, rows)
+    t_end = time.perf_counter()
+
+    if not args.quiet:
+        print(table, end="")
+        print(
+            f"{c.name}: {len(result.trials)} trials; simulation {result.sim_seconds:.2f} s, "
+            f"metrics {t_fig - t_metrics:.2f} s, figure {t_end - t_fig:.2f} s, "
+            f"total {t_end - t_start:.2f} s -> {out}/{{{','.join(OUTPUTS)}}}",
+            file=sys.stderr,
+        )
+    return 0

@@ -1,0 +1,341 @@
+"""Per-trial metrics of a campaign (DIR/trials.csv) and their per-case summary (DIR/summary.json).
+
+Times are seconds after the fault's onset unless named otherwise; speeds are |v| in m/s of the
+true (simulated) state. Both files are written atomically, and the same campaign and seed give
+byte-identical files (fixed column order, floats as '%.6g', JSON with fixed key order).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from arena import sim
+from arena.atomic import atomic_write
+from arena.campaign import analytic, compare
+from arena.campaign.runner import Result, Trial
+from vehicle.firmware import transitions
+from vehicle.phases import (
+    CRASH_LANDING,
+    EMERGENCY_HOVER,
+    IDLE,
+    MOTORS_OFF,
+    OFFBOARD,
+    R_CAUSE_CLEARED,
+    R_HOVER_ELAPSED,
+    R_LANDING_ELAPSED,
+    REASONS,
+)
+
+LANDING_TOLERANCE = 0.1  # s: a touchdown this close to the planned end of the landing is on time
+
+OUTCOMES = {
+    "landed": "the Fig. 4 sequence ran to its end: floor contact after the planned crash landing "
+    "(motors idle; impact_speed shows any drop) or within 0.1 s of its planned end",
+    "floor_in_landing": "reached the floor more than 0.1 s before the crash landing's planned end "
+    "(lower than the last measured height, or sinking)",
+    "floor_in_hover": "hit the floor during the emergency hover (the paper's 8 m/s case)",
+    "ballistic": "the entry gate refused the estimate: motors off, ballistic fall",
+    "recovered": "handed back to the offboard controller (the cause cleared) before any floor "
+    "contact",
+    "airborne": "still in the air at the end of the run (e.g. a fault the fail-safe does not "
+    "react to, such as data loss alone)",
+    "floor_in_offboard": "reached the floor under offboard control without an emergency (not "
+    "expected in these set-ups)",
+    "no_fault": "the fault never started (or the case has none)",
+}
+
+# (name, unit, one-line meaning): the CSV header in order, and the README's column list
+COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("case", "", "case name from the campaign file"),
+    ("variant", "", "model = the campaign's [vehicle]; ideal = the paper's ideal vehicle"),
+    ("seed", "", "trial seed, from (campaign seed, case index, trial index)"),
+    ("trial", "", "trial index within the case, from 0"),
+    ("initial_speed", "m/s", "commanded speed along +x before the fault"),
+    ("outcome", "", "how the trial ended: " + ", ".join(OUTCOMES)),
+    (
+        "speed_after_hover",
+        "m/s",
+        "|v| when the emergency hover ended (the paper's Sec. V-C "
+        "figure); nan if it did not run its full time",
+    ),  # fmt: skip
+    ("impact_speed", "m/s", "|v| at the first floor contact after onset; nan if none"),
+    ("ke_reduction", "", "1 - impact_speed^2 / onset_speed^2; nan if onset speed < 0.1 m/s"),
+    ("time_to_floor", "s", "first floor contact, after onset"),
+    (
+        "max_drift",
+        "m",
+        "largest horizontal distance from the onset position, to the end of the run",
+    ),
+    ("climb_in_hover", "m", "z at the end of the emergency hover minus z at onset"),
+    (
+        "final_vx_sign",
+        "",
+        "sign of v_x at the end of the hover relative to the initial "
+        "velocity: -1 = overshoot (points opposite); nan from hover",
+    ),  # fmt: skip
+    ("time_offboard", "s", "time under offboard control after onset (detection delay, recovery)"),
+    ("time_emergency_hover", "s", "time in emergency hover"),
+    ("time_crash_landing", "s", "time in crash landing"),
+    ("time_idle", "s", "time idle (motors off after the landing) until the run stopped"),
+    ("time_motors_off", "s", "time with the motors cut by the entry gate"),
+    (
+        "gate_reason",
+        "",
+        "entry-gate verdict at the first emergency: passed, gate_update_age, "
+        "gate_angle, gate_speed, not_flying; empty if no emergency",
+    ),  # fmt: skip
+    ("t_onset", "s", "simulated time the fault started"),
+    ("onset_speed", "m/s", "|v| at onset"),
+    ("left_arena", "", "1 if the vehicle crossed the arena's nets (|x| or |y| > 5 m)"),
+    (
+        "gyro_bias_p",
+        "rad/s",
+        "true gyro bias, roll axis, drawn for this trial (the firmware assumes 0)",
+    ),
+    ("gyro_bias_q", "rad/s", "same, pitch axis"),
+    ("gyro_bias_r", "rad/s", "same, yaw axis"),
+    ("gamma_1", "", "true thrust factor of rotor 1 (+x) drawn for this trial (firmware: 1)"),
+    ("gamma_2", "", "same, rotor 2 (+y)"),
+    ("gamma_3", "", "same, rotor 3 (-x)"),
+    ("gamma_4", "", "same, rotor 4 (-y)"),
+)
+NAMES = tuple(c[0] for c in COLUMNS)
+TEXT_COLUMNS = ("case", "variant", "outcome", "gate_reason")
+ID_COLUMNS = ("seed", "trial")
+STAT_COLUMNS = tuple(n for n in NAMES if n not in TEXT_COLUMNS + ID_COLUMNS)
+
+
+def _first(tr, t_from: float, pred) -> tuple[float, int, int, int] | None:
+    for row in tr:
+        if row[0] >= t_from and pred(row):
+            return row
+    return None
+
+
+def _phase_at(tr, t: float, final_phase: int) -> int:
+    """The phase in force during the step that starts at t (transitions log, oldest first)."""
+    ph = tr[0][1] if tr else final_phase
+    for tt, _, dst, _ in tr:
+        if tt <= t:
+            ph = dst
+        else:
+            break
+    return ph
+
+
+def _interp(rec: np.ndarray, col: int, t: float) -> float:
+    ok = ~np.isnan(rec[:, 0])
+    ts = rec[ok, 0].astype(float)
+    if not len(ts) or not (ts[0] <= t <= ts[-1]):
+        return math.nan
+    return float(np.interp(t, ts, rec[ok, col].astype(float)))
+
+
+_Z = sim.REC_FIELDS.index("z")
+_VX = sim.REC_FIELDS.index("vx")
+
+
+def _first_impact(rec: np.ndarray, ps, t_on: float, dt_rec: float) -> tuple[float, float]:
+    """(time, speed) of the first floor contact after onset.
+
+    The plant keeps the exact time and speed of its latest touchdown (a lift-off re-arms it), so
+    when the recording shows an earlier contact the recording's value is used instead (to within
+    one recorded interval).
+    """
+    t_plant, v_plant = float(ps["impact_t"]), float(ps["impact_speed"])
+    ts = rec[:, 0]
+    hit = np.flatnonzero((ts >= t_on) & (rec[:, _Z] <= 0.0))
+    if not len(hit):
+        return (t_plant, v_plant) if t_plant >= t_on else (math.nan, math.nan)
+    j = int(hit[0])
+    t_rec = float(ts[j])
+    if t_plant >= t_on and t_plant <= t_rec + dt_rec * 1.01:
+        return t_plant, v_plant
+    prev = rec[max(j - 1, 0)]
+    return t_rec, float(np.sqrt(np.sum(prev[_VX : _VX + 3].astype(float) ** 2)))
+
+
+def trial_row(r: Result, t: Trial) -> dict[str, Any]:
+    """The metrics of one trial (a trials.csv row, unformatted)."""
+    b, i = r.batch, t.index
+    s, ps, fw = b.sim[i], b.ps[i], b.fw[i]
+    dt = float(b.fp["dt"][i])
+    rec = r.rec[i]
+    tr = transitions(fw)
+    row: dict[str, Any] = dict.fromkeys(NAMES, math.nan)
+    row.update(
+        case=t.case, variant=t.variant, seed=t.seed, trial=t.trial,
+        initial_speed=t.initial_speed, gate_reason="", left_arena=int(bool(ps["left_arena"])),
+        gyro_bias_p=t.gyro_bias[0], gyro_bias_q=t.gyro_bias[1], gyro_bias_r=t.gyro_bias[2],
+        gamma_1=t.gamma[0], gamma_2=t.gamma[1], gamma_3=t.gamma[2], gamma_4=t.gamma[3],
+    )  # fmt: skip
+    names = ("offboard", "emergency_hover", "crash_landing", "idle", "motors_off")
+    for ph, name in enumerate(names):
+        row[f"time_{name}"] = float(s["phase_time"][ph])
+    t_on = float(s["t_onset"])
+    if math.isnan(t_on):
+        row["outcome"] = "no_fault"
+        return row
+    onset_speed = float(s["onset_speed"])
+    row.update(t_onset=t_on, onset_speed=onset_speed, max_drift=float(s["max_drift"]))
+    row["speed_after_hover"] = float(s["speed_after_hover"])
+
+    entry = _first(tr, t_on, lambda x: x[1] == OFFBOARD)
+    gate_failed = entry is not None and entry[2] == MOTORS_OFF
+    if entry is not None:
+        row["gate_reason"] = "passed" if entry[2] == EMERGENCY_HOVER else REASONS[entry[3]]
+    hover_end = _first(tr, t_on, lambda x: x[1] == EMERGENCY_HOVER and x[3] == R_HOVER_ELAPSED)
+    handback = _first(tr, t_on, lambda x: x[2] == OFFBOARD and x[3] == R_CAUSE_CLEARED)
+
+    t_imp, v_imp = _first_impact(rec, ps, t_on, r.rec_every * dt)
+    if not math.isnan(t_imp):
+        row["impact_speed"] = v_imp
+        row["time_to_floor"] = t_imp - t_on
+        if onset_speed >= 0.1:
+            row["ke_reduction"] = 1.0 - v_imp**2 / onset_speed**2
+    if hover_end is not None and (math.isnan(t_imp) or hover_end[0] < t_imp):
+        t_he = hover_end[0]
+        row["climb_in_hover"] = _interp(rec, _Z, t_he) - float(s["onset_pos"][2])
+        if t.initial_speed > 0.0:
+            row["final_vx_sign"] = float(np.sign(_interp(rec, _VX, t_he)))
+
+    if handback is not None and (math.isnan(t_imp) or handback[0] < t_imp):
+        outcome = "recovered"
+    elif gate_failed:
+        outcome = "ballistic"
+    elif not math.isnan(t_imp):
+        phase = _phase_at(tr, t_imp - 0.5 * dt, int(fw["phase"]))
+        outcome = {
+            EMERGENCY_HOVER: "floor_in_hover",
+            CRASH_LANDING: "landed",
+            IDLE: "landed",
+            MOTORS_OFF: "ballistic",
+            OFFBOARD: "floor_in_offboard",
+        }[phase]
+        if phase == CRASH_LANDING:
+            end = _first(tr, t_imp - 0.5 * dt, lambda x: x[3] == R_LANDING_ELAPSED)
+            if end is None and hover_end is not None:  # the run stopped before the landing did
+                end = (hover_end[0] + float(fw["landing_time"]),)
+            if end is not None and end[0] - t_imp > LANDING_TOLERANCE:
+                outcome = "floor_in_landing"
+    else:
+        outcome = "airborne"
+    row["outcome"] = outcome
+    return row
+
+
+def trial_rows(r: Result) -> list[dict[str, Any]]:
+    return [trial_row(r, t) for t in r.trials]
+
+
+def _fmt(name: str, value: Any) -> str:
+    if name in TEXT_COLUMNS:
+        return str(value)
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return str(int(value))
+    return f"{float(value):.6g}"
+
+
+def write_trials_csv(path, rows: list[dict[str, Any]]) -> None:
+    """DIR/trials.csv, atomically."""
+    with atomic_write(path, newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(NAMES)
+        for row in rows:
+            w.writerow([_fmt(n, row[n]) for n in NAMES])
+
+
+def _stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "count": len(rows),
+        "outcomes": {k: sum(r["outcome"] == k for r in rows) for k in OUTCOMES},
+        "mean": {},
+        "std": {},
+        "n": {},
+    }
+    for name in STAT_COLUMNS:
+        x = np.array([float(r[name]) for r in rows], dtype=float)
+        x = x[~np.isnan(x)]
+        out["n"][name] = int(len(x))
+        out["mean"][name] = float(np.mean(x)) if len(x) else math.nan
+        out["std"][name] = float(np.std(x, ddof=1)) if len(x) > 1 else math.nan
+    return out
+
+
+def _fault_dict(case) -> dict[str, Any] | None:
+    f = case.fault
+    if f is None:
+        return None
+    return {
+        "kind": f.kind,
+        "trigger": f.trigger,
+        "at": f.at,
+        "duration": f.duration,
+        "corrupt_theta_deg": f.corrupt_theta_deg,
+        "corrupt_speed": f.corrupt_speed,
+    }
+
+
+def summarize(r: Result, rows: list[dict[str, Any]], source: str = "") -> dict[str, Any]:
+    """The summary.json document: per case, the statistics of every numeric column per variant,
+    the paper's figure where there is one, and the prediction of eq (25)."""
+    c = r.campaign
+    fw = c.firmware
+    cases = []
+    for ci, case in enumerate(c.case):
+        mine = [row for row, t in zip(rows, r.trials, strict=True) if t.case_index == ci]
+        entry: dict[str, Any] = {
+            "name": case.name,
+            "index": ci,
+            "initial_speed": case.initial_speed,
+            "fault": _fault_dict(case),
+        }
+        entry.update(_stats([row for row in mine if row["variant"] == "model"]))
+        ideal = [row for row in mine if row["variant"] == "ideal"]
+        if ideal:
+            entry["ideal"] = _stats(ideal)
+        theta_trim = analytic.trim_pitch(c.vehicle, case.initial_speed)
+        entry["analytic"] = analytic.prediction(
+            case.initial_speed, fw.zeta, fw.omega_n, fw.hover_time, 0.0
+        )
+        entry["analytic_trim"] = analytic.prediction(
+            case.initial_speed, fw.zeta, fw.omega_n, fw.hover_time, theta_trim
+        )
+        entry["paper"] = compare.paper_figures(c, case)
+        cases.append(entry)
+    return {
+        "campaign": c.name,
+        "description": c.description,
+        "source": source,
+        "backend": "sim",
+        "seed": c.seed,
+        "duration": c.duration,
+        "lead_time": c.lead_time,
+        "height": c.height,
+        "ideal_too": any(t.variant == "ideal" for t in r.trials),
+        "outcomes": OUTCOMES,
+        "columns": {name: {"unit": unit, "meaning": doc} for name, unit, doc in COLUMNS},
+        "cases": cases,
+    }
+
+
+def _nan_to_none(x: Any) -> Any:
+    if isinstance(x, float):
+        return None if math.isnan(x) or math.isinf(x) else x
+    if isinstance(x, dict):
+        return {k: _nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_nan_to_none(v) for v in x]
+    return x
+
+
+def write_summary_json(path, summary: dict[str, Any]) -> None:
+    """DIR/summary.json, atomically (NaN -> null)."""
+    text = json.dumps(_nan_to_none(summary), indent=2, allow_nan=False) + "\n"
+    with atomic_write(path) as f:
+        f.write(text)

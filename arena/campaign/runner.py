@@ -1,0 +1,208 @@
+"""A campaign as ONE lockstep-simulator batch: every trial of every case (and, with ``ideal_too``,
+the same trials on the ideal vehicle) along the leading axis, run in chunks so a progress bar can
+advance, recorded at 100 Hz for the figure and the metrics that need a trajectory.
+
+Each trial has a seed derived from (campaign seed, case index, trial index) by numpy's
+SeedSequence. It seeds the simulator's per-vehicle streams (gyro noise, mocap noise, link jitter)
+and a numpy Generator that draws the trial's residual calibration errors, so a trial's result does
+not depend on the other cases, the trial counts or the thread count.
+
+The set-up follows Section V-A: the vehicle flies a straight line along +x at initial_speed under
+offboard control, starting lead_time before the trigger line, at the campaign height; the fault
+starts when it crosses the line (not before lead_time).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from arena import sim
+from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Case, Vehicle
+from arena.missions import LINE
+
+REC_EVERY = 8  # steps between recorded rows: 800 Hz / 8 = 100 Hz
+CHUNK = 0.25  # s of simulated time per kernel call (one progress-bar tick)
+GAMMA_CLIP = (0.5, 1.5)  # a drawn thrust factor is kept physical
+
+VARIANTS = ("model", "ideal")
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One row of the batch."""
+
+    index: int
+    variant: str  # "model": the campaign's [vehicle]; "ideal": the paper's ideal vehicle
+    case_index: int
+    case: str
+    trial: int
+    seed: int
+    initial_speed: float
+    gyro_bias: tuple[float, float, float]  # rad/s, true (uncalibrated) bias drawn for this trial
+    gamma: tuple[float, float, float, float]  # true thrust factors; the firmware assumes 1
+
+
+@dataclass
+class Result:
+    campaign: Campaign
+    trials: list[Trial]
+    batch: sim.Batch
+    rec: np.ndarray  # (M, n, len(sim.REC_FIELDS)) float32, NaN after a trial stopped
+    rec_every: int
+    sim_seconds: float  # wall time spent in the simulator kernel
+
+
+def trial_seed(seed: int, case_index: int, trial: int) -> int:
+    """A 63-bit seed for one trial, independent of every other trial's."""
+    state = np.random.SeedSequence([seed, case_index, trial]).generate_state(1, np.uint64)[0]
+    return int(state >> np.uint64(1))
+
+
+def draw_errors(seed: int, v: Vehicle) -> tuple[np.ndarray, np.ndarray]:
+    """(gyro bias (3,), thrust factors (4,)) for one trial: N(0, sigma) per axis and per rotor."""
+    z = np.random.default_rng(seed).standard_normal(7)
+    bias = v.gyro_bias_sigma * z[:3]
+    gamma = np.clip(1.0 + v.thrust_factor_sigma * z[3:], *GAMMA_CLIP)
+    return bias, gamma
+
+
+def _fault_fields(c: Campaign, case: Case) -> dict[str, float]:
+    f = case.fault
+    if f is None:
+        return {"fault_kind": sim.NO_FAULT}
+    out = {
+        "fault_kind": sim.FAULT_KINDS.index(f.kind),
+        "duration": math.inf if f.duration is None else f.duration,
+        "corrupt_theta": math.radians(f.corrupt_theta_deg),
+        "corrupt_vx": f.corrupt_speed,
+    }
+    if f.trigger == "time":
+        out.update(trigger=sim.AT_TIME, trigger_value=f.at, not_before=0.0)
+    elif c.start_x(case) < f.at:
+        out.update(trigger=sim.X_CROSSES, trigger_value=f.at, not_before=c.lead_time)
+    else:
+        # a vehicle that starts on the line (hover) has already crossed it; the simulator's
+        # x >= at test would fire on whichever mm-sized wobble first reaches the line after
+        # lead_time, so fire at lead_time itself.
+        out.update(trigger=sim.AT_TIME, trigger_value=c.lead_time, not_before=c.lead_time)
+    return out
+
+
+def trials_of(c: Campaign, ideal_too: bool = False) -> list[Trial]:
+    """The batch layout: variant-major, then case, then trial."""
+    out: list[Trial] = []
+    variants = [("model", c.vehicle)] + ([("ideal", IDEAL_VEHICLE)] if ideal_too else [])
+    for variant, v in variants:
+        for ci, case in enumerate(c.case):
+            for ti in range(c.trials_of(case)):
+                seed = trial_seed(c.seed, ci, ti)
+                bias, gamma = draw_errors(seed, v)
+                out.append(
+                    Trial(
+                        len(out),
+                        variant,
+                        ci,
+                        case.name,
+                        ti,
+                        seed,
+                        case.initial_speed,
+                        tuple(float(x) for x in bias),
+                        tuple(float(x) for x in gamma),
+                    )  # fmt: skip
+                )
+    return out
+
+
+def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]:
+    """A prepared batch (steady flight at each trial's start) and its row layout."""
+    trials = trials_of(c, ideal_too)
+    b = sim.new_batch(len(trials), seeds=np.array([t.seed for t in trials], dtype=np.int64))
+    vehicles = {"model": c.vehicle, "ideal": IDEAL_VEHICLE}
+    fw, lk = c.firmware, c.link
+    for t in trials:
+        i = t.index
+        v = vehicles[t.variant]
+        case = c.case[t.case_index]
+        pp = b.pp[i]
+        pp["rotor_drag"] = v.rotor_drag
+        pp["rotor_drag_z"] = v.rotor_drag_z
+        pp["frame_drag_xy"] = v.frame_drag_xy
+        pp["frame_drag_z"] = v.frame_drag_z
+        pp["inflow_gain"] = v.inflow_gain
+        pp["motor_tau"] = v.motor_tau
+        pp["gyro_noise"] = v.gyro_noise
+        pp["gyro_bias"] = t.gyro_bias
+        pp["gamma"] = t.gamma
+        b.mp[i]["pos_noise"] = v.mocap_pos_noise
+        b.mp[i]["att_noise"] = math.radians(v.mocap_att_noise_deg)
+        op = b.op[i]
+        op["drag_lin"], op["drag_quad"] = v.feedforward()
+        op["update_period"] = 1.0 / lk.update_rate_hz
+        fp = b.fp[i]
+        fp["zeta"] = fw.zeta
+        fp["omega_n"] = fw.omega_n
+        fp["k_q"] = fw.k_q
+        fp["update_delay_steps"] = fw.update_delay_steps
+        fp["lambda_"] = fw.lambda_
+        fp["cmd_timeout"] = fw.cmd_timeout
+        fp["hover_time"] = fw.hover_time
+        fp["crash_accel"] = fw.crash_accel
+        fp["angle_limit"] = math.radians(fw.angle_limit_deg)
+        fp["gate_max_update_age"] = fw.gate_max_update_age
+        fp["gate_max_angle"] = math.radians(fw.gate_max_angle_deg)
+        fp["gate_max_speed"] = fw.gate_max_speed
+        for link, name in ((b.link_cmd, "cmd"), (b.link_data, "data"), (b.link_mocap, "mocap")):
+            link[i]["delay"] = getattr(lk, f"{name}_delay")
+            link[i]["jitter"] = getattr(lk, f"{name}_jitter")
+            link[i]["loss"] = getattr(lk, f"{name}_loss")
+        mi = b.mission[i]
+        mi["kind"] = LINE
+        mi["p0"] = (c.start_x(case), 0.0, c.height)
+        mi["v"] = (case.initial_speed, 0.0, 0.0)
+        for key, value in _fault_fields(c, case).items():
+            b.sim[i][key] = value
+    sim.prepare(b)
+    return b, trials
+
+
+def simulate(
+    b: sim.Batch,
+    duration: float,
+    progress: Callable[[float], None] | None = None,
+    chunk: float = CHUNK,
+    rec_every: int = REC_EVERY,
+) -> np.ndarray:
+    """Step the batch to ``duration`` in chunks of ``chunk`` s; return the 100 Hz recording.
+
+    The result does not depend on ``chunk``: each vehicle resumes from its own step index.
+    """
+    dt = float(b.fp["dt"][0])
+    n_steps = int(round(duration / dt))
+    b.sim["t_end"] = duration
+    rec = sim.recording(b, duration, rec_every)
+    per_call = max(1, int(round(chunk / dt)))
+    k = 0
+    while k < n_steps:
+        k = min(n_steps, k + per_call)
+        sim.advance(b, k, rec_every, rec)
+        if progress is not None:
+            progress(k / n_steps)
+        if bool(b.sim["done"].all()):
+            break
+    if progress is not None:
+        progress(1.0)
+    return rec
+
+
+def run(
+    c: Campaign, ideal_too: bool = False, progress: Callable[[float], None] | None = None
+) -> Result:
+    b, trials = build(c, ideal_too or c.ideal_too)
+    t0 = time.perf_counter()
+    rec = simulate(b, c.duration, progress)
+    return Result(c, trials, b, rec, REC_EVERY, time.perf_counter() - t0)

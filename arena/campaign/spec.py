@@ -1,0 +1,243 @@
+"""The campaign file: a TOML document decoded with validation into msgspec Structs.
+
+Every table forbids unknown keys and every number carries a range (NaN and infinity fail the
+range checks), so a typo or an impossible value is refused with the key's path, e.g.
+``campaigns/x.toml: Invalid enum value 'meteor' - at `$.case[0].fault.kind```.
+
+Units are SI unless the key says otherwise (``_deg``). Every [vehicle] error term defaults to zero:
+a file without [vehicle] flies the paper's ideal vehicle. [firmware] defaults are the paper's.
+
+    name = "example"
+    seed = 1
+    trials = 10                      # per case, unless the case says otherwise
+    duration = 8.0                   # s of simulated time per trial
+    lead_time = 0.5                  # s of offboard flight before the fault
+    height = 1.5                     # m
+    [vehicle]  ...                   # error model (Vehicle)
+    [firmware] ...                   # onboard parameters (Firmware)
+    [link]     ...                   # channel delays (Link)
+    [[case]]
+    name = "4 m/s"
+    initial_speed = 4.0              # m/s along +x
+    fault = { kind = "mocap_outage", trigger = "x_crosses", at = 0.0 }
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+
+from arena.cli import UsageError
+from vehicle import hummingbird as hb
+from vehicle.estimator import RING
+
+
+def Range(lo: float, hi: float, *, lo_open: bool = False) -> object:  # used as a type
+    """A float in [lo, hi] (or (lo, hi] with lo_open); NaN and infinities fail the check."""
+    kw = {"gt": lo} if lo_open else {"ge": lo}
+    return Annotated[float, msgspec.Meta(le=hi, **kw)]
+
+
+NonNeg = Annotated[float, msgspec.Meta(ge=0.0, le=1e3)]
+Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Delay = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Trials = Annotated[int, msgspec.Meta(ge=1, le=100_000)]
+Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[^\x00-\x1f\x7f]+$")]
+
+ARENA_HALF = 5.0  # m, half-width of the arena (vehicle.plant PLANT_PARAMS.arena_half)
+ARENA_HEIGHT = 10.0  # m
+
+
+class Vehicle(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The error model of the simulated vehicle (vehicle.plant, mocap.model): what the paper's
+    controller does not know. All zero = the paper's ideal vehicle."""
+
+    # residual calibration errors, drawn per trial (numpy Generator seeded by the trial seed)
+    gyro_bias_sigma: Range(0.0, 0.5) = 0.0  # rad/s, std per axis of the uncalibrated gyro bias
+    thrust_factor_sigma: Range(0.0, 0.2) = 0.0  # std of gamma_i - 1 per rotor (clipped to +-50 %)
+    # aerodynamics and actuators
+    rotor_drag: Range(0.0, 10.0) = 0.0  # 1/s, linear in body-frame airspeed, rotor plane
+    rotor_drag_z: Range(0.0, 10.0) = 0.0  # 1/s, linear along body z
+    frame_drag_xy: Range(0.0, 10.0) = 0.0  # 1/m, quadratic
+    frame_drag_z: Range(0.0, 10.0) = 0.0  # 1/m, quadratic
+    inflow_gain: Range(0.0, 1.0) = 0.0  # s/m, thrust change per axial airspeed
+    motor_tau: Range(0.0, 0.5) = 0.0  # s, first-order motor lag
+    # sensors
+    gyro_noise: Range(0.0, 0.1) = 0.0  # rad/s/sqrt(Hz), white-noise density
+    mocap_pos_noise: Range(0.0, 0.1) = 0.0  # m, 1 sigma
+    mocap_att_noise_deg: Range(0.0, 10.0) = 0.0  # deg, 1 sigma per axis
+    # the ground station's drag feed-forward: true = the vehicle's own rotor_drag and
+    # frame_drag_xy (an identified vehicle), false = none, [lin 1/s, quad 1/m] = these values
+    offboard_drag: bool | tuple[NonNeg, NonNeg] = True
+
+    def feedforward(self) -> tuple[float, float]:
+        """(drag_lin, drag_quad) for the offboard controller."""
+        if self.offboard_drag is True:
+            return self.rotor_drag, self.frame_drag_xy
+        if self.offboard_drag is False:
+            return 0.0, 0.0
+        return float(self.offboard_drag[0]), float(self.offboard_drag[1])
+
+
+IDEAL_VEHICLE = Vehicle()
+"""The paper's vehicle model: no drag, no bias, no noise, no inflow, thrust factors exact."""
+
+
+class Firmware(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """Onboard parameters (vehicle.firmware FIRMWARE_PARAMS); defaults are the paper's."""
+
+    zeta: Range(0.0, 10.0, lo_open=True) = hb.ZETA  # damping ratio, eq (24)
+    omega_n: Range(0.0, 50.0, lo_open=True) = hb.OMEGA_N  # rad/s, eq (24)
+    k_q: Range(0.0, 1000.0, lo_open=True) = hb.K_Q  # 1/s, rate-loop gain, eq (26)
+    update_delay_steps: Annotated[int, msgspec.Meta(ge=0, le=RING)] = hb.UPDATE_DELAY_STEPS  # N
+    lambda_: Range(0.0, 1.0) = 0.9  # rate-estimator filter parameter, eq (18)
+    cmd_timeout: Range(0.0, 10.0, lo_open=True) = 0.05  # s
+    hover_time: Range(0.0, 60.0) = hb.EMERGENCY_HOVER_TIME  # s
+    crash_accel: Range(0.0, hb.G, lo_open=True) = hb.CRASH_LANDING_ACCEL  # m/s^2
+    angle_limit_deg: Range(0.0, 90.0, lo_open=True) = 60.0  # |theta| bound on (24), hb.ANGLE_LIMIT
+    gate_max_update_age: Range(0.0, 3600.0, lo_open=True) = hb.GATE_MAX_UPDATE_AGE  # s
+    gate_max_angle_deg: Range(0.0, 180.0, lo_open=True) = 60.0  # hb.GATE_MAX_ANGLE, Sec. IV-C
+    gate_max_speed: Range(0.0, 100.0, lo_open=True) = hb.GATE_MAX_SPEED  # m/s
+
+
+class Link(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The three channels (channels.link LINK) and the data-channel update rate.
+
+    The defaults make N = 21 steps: 10 ms mocap latency + 16.25 ms data channel = 26.25 ms."""
+
+    cmd_delay: Delay = 0.005  # s, command channel, ground -> vehicle
+    data_delay: Delay = 0.01625  # s, data channel (state updates), ground -> vehicle
+    mocap_delay: Delay = 0.010  # s, frame grab -> ground station
+    cmd_jitter: Delay = 0.0  # s, extra delay uniform in [0, jitter]
+    data_jitter: Delay = 0.0
+    mocap_jitter: Delay = 0.0
+    cmd_loss: Probability = 0.0  # probability that a message is dropped
+    data_loss: Probability = 0.0
+    mocap_loss: Probability = 0.0
+    update_rate_hz: Range(0.0, 200.0, lo_open=True) = 10.0  # state updates, Sec. V-A
+
+
+class Fault(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """What fails, when, and for how long.
+
+    trigger "x_crosses": the fault starts when the vehicle's x reaches ``at`` (m), but not before
+    lead_time; the vehicle starts lead_time before that line, so it faults at about lead_time
+    (exactly lead_time when it starts on the line: hover). trigger "time": at ``at`` s of
+    simulated time from the start of the run. ``duration`` absent: the fault never clears.
+    """
+
+    kind: Literal["mocap_outage", "occlusion", "command_loss", "data_loss"]
+    trigger: Literal["x_crosses", "time"] = "x_crosses"
+    at: Range(-1e3, 1e3) = 0.0
+    duration: Range(0.0, 3600.0, lo_open=True) | None = None  # s; absent: never clears
+    corrupt_theta_deg: Range(-180.0, 180.0) = 0.0  # added to the onboard pitch estimate at onset
+    corrupt_speed: Range(-50.0, 50.0) = 0.0  # m/s added to the onboard v_x estimate at onset
+
+
+class Case(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    name: Name
+    initial_speed: Range(0.0, 50.0)  # m/s along +x
+    trials: Trials | None = None  # default: the campaign's
+    fault: Fault | None = None  # absent: a fault-free baseline
+
+
+class Campaign(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    name: Name
+    seed: Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+    case: Annotated[list[Case], msgspec.Meta(min_length=1, max_length=1000)]
+    description: str = ""
+    trials: Trials = 10
+    duration: Range(0.0, 600.0, lo_open=True) = 8.0  # s
+    lead_time: Range(0.0, 60.0) = 0.5  # s
+    height: Range(0.0, ARENA_HEIGHT, lo_open=True) = 1.5  # m
+    ideal_too: bool = False  # also fly every trial on the ideal vehicle
+    vehicle: Vehicle = msgspec.field(default_factory=Vehicle)
+    firmware: Firmware = msgspec.field(default_factory=Firmware)
+    link: Link = msgspec.field(default_factory=Link)
+
+    def trials_of(self, case: Case) -> int:
+        return case.trials if case.trials is not None else self.trials
+
+    def start_x(self, case: Case) -> float:
+        """Where the line mission starts: lead_time of flight before the trigger line."""
+        f = case.fault
+        line = f.at if f is not None and f.trigger == "x_crosses" else 0.0
+        return line - case.initial_speed * self.lead_time
+
+
+def _at(path: str) -> str:
+    return f" - at `{path}`"
+
+
+def check(c: Campaign) -> None:
+    """Rules that span several keys; raises ValueError with msgspec's ``- at `$.path``` style."""
+    names: dict[str, int] = {}
+    for i, case in enumerate(c.case):
+        if case.name in names:
+            raise ValueError(
+                f"duplicate case name {case.name!r} (also $.case[{names[case.name]}])"
+                + _at(f"$.case[{i}].name")
+            )
+        names[case.name] = i
+        x0 = c.start_x(case)
+        if abs(x0) > ARENA_HALF:
+            raise ValueError(
+                f"the vehicle would start at x = {x0:.3g} m, outside the arena (|x| <= "
+                f"{ARENA_HALF:g} m): lower initial_speed or lead_time" + _at(f"$.case[{i}]")
+            )
+        f = case.fault
+        if f is None:
+            continue
+        if f.trigger == "time" and not (0.0 <= f.at < c.duration):
+            raise ValueError(
+                f"a time trigger must lie in [0, duration = {c.duration:g} s), got {f.at:g}"
+                + _at(f"$.case[{i}].fault.at")
+            )
+        if f.trigger == "x_crosses":
+            if abs(f.at) > ARENA_HALF:
+                raise ValueError(
+                    f"the trigger line x = {f.at:g} m is outside the arena (|x| <= "
+                    f"{ARENA_HALF:g} m)" + _at(f"$.case[{i}].fault.at")
+                )
+            if c.lead_time >= c.duration:
+                raise ValueError(
+                    f"lead_time ({c.lead_time:g} s) must be shorter than duration "
+                    f"({c.duration:g} s), or no fault would start" + _at("$.lead_time")
+                )
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def decode(text: str | bytes, source: str = "<campaign>") -> Campaign:
+    """Decode and check a campaign document; any problem -> UsageError naming source and key."""
+    try:
+        c = msgspec.toml.decode(text, type=Campaign)
+        check(c)
+    except msgspec.ValidationError as exc:
+        msg = str(exc)
+        if " - at `$" not in msg:
+            msg += _at("$")  # msgspec omits the path for the top-level table
+        raise UsageError(f"{source}: {_one_line(msg)}") from None
+    except msgspec.DecodeError as exc:  # malformed TOML (or not UTF-8)
+        raise UsageError(f"{source}: malformed TOML: {_one_line(exc)}") from None
+    except ValueError as exc:
+        raise UsageError(f"{source}: {_one_line(exc)}") from None
+    return c
+
+
+def load(path: str | Path) -> Campaign:
+    """Read and decode a campaign file; a missing or unreadable file is a one-line UsageError."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise UsageError(f"{path}: no such campaign file") from None
+    except IsADirectoryError:
+        raise UsageError(f"{path}: is a directory, not a campaign file") from None
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return decode(data, str(path))
