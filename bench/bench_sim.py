@@ -44,7 +44,9 @@ def main() -> None:
         wall = time.perf_counter() - t0
         rate = m * steps / wall
         rt = args.seconds / wall
-        print(f"M = {m:>6}: {rate / 1e6:7.2f} M vehicle-steps/s  ({rt * m:10.0f} vehicle-seconds/s)")
+        print(
+            f"M = {m:>6}: {rate / 1e6:7.2f} M vehicle-steps/s  ({rt * m:10.0f} vehicle-seconds/s)"
+        )
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ import time
 
 import numpy as np
 
-from vehicle import firmware, hummingbird as hb, onboard, plant
+from vehicle import firmware, onboard, plant
+from vehicle import hummingbird as hb
 
 
 def main(n: int = 50_000) -> None:

@@ -9,5 +9,4 @@ import functools
 
 import numba as nb
 
-
 jit = functools.partial(nb.njit, cache=True, error_model="numpy")
