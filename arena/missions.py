@@ -70,3 +70,20 @@ def _waypoints(ms, tt: float, out) -> None:
                 out[3 + i] = (b[i] - a[i]) / seg * speed if seg > 0 else 0.0
             return
         s -= seg
+
+
+@jit
+def land(ms, x: float, y: float, z: float, t: float, speed: float) -> None:
+    """Switch mission record ms to a vertical descent at ``speed`` from (x, y, z), starting at t.
+
+    Section III: when the data channel fails the ground station lands the vehicle with its
+    regular controller, since the fail-safe could no longer rely on fresh onboard estimates.
+    """
+    ms.kind = LINE
+    ms.p0[0] = x
+    ms.p0[1] = y
+    ms.p0[2] = z
+    ms.v[0] = 0.0
+    ms.v[1] = 0.0
+    ms.v[2] = -speed
+    ms.t_start = t

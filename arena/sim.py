@@ -17,6 +17,7 @@ import numba as nb
 import numpy as np
 
 from arena import offboard as ob
+from arena.missions import land
 from channels.link import LINK, transit
 from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure
 from vehicle import firmware, plant
@@ -60,6 +61,9 @@ SIM = RecordSpec(
         Field("speed_after_hover", math.nan),
         Field("max_drift", 0.0),
         Field("phase_time", 0.0, shape=(5,)),
+        Field("data_silence", 0.5, doc="s without telemetry before the ground station lands"),
+        Field("t_data_down", math.nan, doc="since when the data channel is down"),
+        Field("landing_ordered", False, "?", doc="the ground station is landing the vehicle"),
         Field("t_end", 10.0, doc="stop time, s"),
         Field("t_after", 1.0, doc="keep running this long after landing, s"),
         Field("done", False, "?"),
@@ -261,6 +265,7 @@ def _run_one(ps, pp, fw, fp, ms, mp, os, op, mi, lc, ld, lm, sm, n_steps, rec_ev
     while k < n_steps and not sm.done:
         t = k * dt
         _faults(ps, fw, ms, lc, ld, sm, t)
+        _data_channel_watch(os, mi, ld, sm, t)
         # motion capture frame grab, then its trip to the ground station
         if k % mocap_period == 0 and measure(ms, mp, ps.pos, ps.quat, frame):
             d = transit(lm)
@@ -354,6 +359,20 @@ def _faults(ps, fw, ms, lc, ld, sm, t: float) -> None:
     elif sm.fault_on and t - sm.t_onset >= sm.duration:
         sm.fault_on = False
         _set_fault(ms, lc, ld, sm.fault_kind, False)
+
+
+@jit
+def _data_channel_watch(os, mi, ld, sm, t: float) -> None:
+    """The ground station hears the vehicle over the duplex data channel; silence for
+    ``data_silence`` means that channel failed, and it lands the vehicle (Section III)."""
+    if not ld.down:
+        sm.t_data_down = math.nan
+        return
+    if math.isnan(sm.t_data_down):
+        sm.t_data_down = t
+    if not sm.landing_ordered and t - sm.t_data_down >= sm.data_silence:
+        sm.landing_ordered = True
+        land(mi, os.pos[0], os.pos[1], os.pos[2], t, 0.5)
 
 
 @jit
