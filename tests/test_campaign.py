@@ -303,7 +303,10 @@ def test_outcomes_of_the_examples_campaign():
     assert bad["time_emergency_hover"] == 0.0 and bad["time_motors_off"] > 0.0
     # a free fall from 1.5 m: sqrt(2 g h) = 5.4 m/s, after sqrt(2 h / g) = 0.55 s
     assert bad["impact_speed"] == pytest.approx(math.sqrt(2 * 9.81 * 1.5), abs=0.3)
-    assert rows["data loss only"]["outcome"] == "airborne"
+    # Sec. III: data channel lost alone -> the ground station lands it, no emergency
+    assert rows["data loss only"]["outcome"] == "landed_by_ground"
+    assert rows["data loss only"]["gate_reason"] == ""
+    assert rows["data loss only"]["impact_speed"] < 1.0
 
 
 def test_paper_campaign_file_matches_section_v_a():

@@ -42,10 +42,9 @@ OUTCOMES = {
     "ballistic": "the entry gate refused the estimate: motors off, ballistic fall",
     "recovered": "handed back to the offboard controller (the cause cleared) before any floor "
     "contact",
-    "airborne": "still in the air at the end of the run (e.g. a fault the fail-safe does not "
-    "react to, such as data loss alone)",
-    "floor_in_offboard": "reached the floor under offboard control without an emergency (not "
-    "expected in these set-ups)",
+    "airborne": "still in the air at the end of the run",
+    "landed_by_ground": "landed by the ground station's regular controller, no emergency: what "
+    "Sec. III prescribes when only the data channel fails",
     "no_fault": "the fault never started (or the case has none)",
 }
 
@@ -215,7 +214,7 @@ def trial_row(r: Result, t: Trial) -> dict[str, Any]:
             CRASH_LANDING: "landed",
             IDLE: "landed",
             MOTORS_OFF: "ballistic",
-            OFFBOARD: "floor_in_offboard",
+            OFFBOARD: "landed_by_ground",
         }[phase]
         if phase == CRASH_LANDING:
             end = _first(tr, t_imp - 0.5 * dt, lambda x: x[3] == R_LANDING_ELAPSED)
