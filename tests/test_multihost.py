@@ -228,7 +228,7 @@ def test_veth_cut_sends_every_far_vehicle_into_the_failsafe_and_back(hosts, tmp_
     )
     for vid, samples in probe.samples.items():
         vt_cut = t_cut - probe.to_monotonic(vid, 0.0)  # the cut on this vehicle's clock
-        got = _first_transition(samples, "emergency_hover", vt_cut - 0.2)
+        got = _first_transition(samples, "emergency_hover", vt_cut - 0.02)
         assert got is not None, (vid, samples[-1])
         t_em, reason = got
         assert reason == "command_timeout", (vid, reason)
@@ -244,7 +244,7 @@ def test_veth_cut_sends_every_far_vehicle_into_the_failsafe_and_back(hosts, tmp_
     )
     for vid, samples in probe.samples.items():
         vt_cut = t_cut - probe.to_monotonic(vid, 0.0)
-        since = {(t, d, r) for s in samples for t, _, d, r in s["tr"] if t >= vt_cut - 0.2}
+        since = {(t, d, r) for s in samples for t, _, d, r in s["tr"] if t >= vt_cut - 0.02}
         assert any(d == "offboard" and r == "cause_cleared" for _, d, r in since), (vid, since)
         assert not any(d in ("idle", "motors_off") for _, d, _ in since), (vid, since)
     assert all(s["z"] > 0.2 for s in lat.values()), lat  # caught in the air, not on the floor
