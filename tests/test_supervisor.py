@@ -199,13 +199,17 @@ TABLE = {
         [FLY, Seg(1.0, cmd=False, upd=False), Seg(0.5, cmd=False)],
         [(S(1), OFFBOARD, EMERGENCY_HOVER, R_MOCAP_LOST)],
     ),
-    "not flying -> idle": (
-        [Seg(0.5, c=0.3 * hb.G), Seg(0.5, cmd=None)],
+    "not flying (resting on the floor) -> idle": (
+        [Seg(0.5, c=0.3 * hb.G, state={"z": 0.02}), Seg(0.5, cmd=None, state={"z": 0.02})],
         [(TIMEOUT, OFFBOARD, IDLE, R_NOT_FLYING)],
     ),
     "not flying -> idle on the mocap flag too": (
-        [Seg(0.5, c=0.3 * hb.G), Seg(0.5, cmd=False, c=0.3 * hb.G)],
+        [Seg(0.5, state={"z": 0.05}), Seg(0.5, cmd=False, upd=False)],
         [(S(1), OFFBOARD, IDLE, R_NOT_FLYING)],
+    ),
+    "little thrust commanded at height is still flying -> emergency_hover": (
+        [Seg(0.5, c=0.3 * hb.G), Seg(0.5, cmd=None)],
+        [(TIMEOUT, OFFBOARD, EMERGENCY_HOVER, R_CMD_TIMEOUT)],
     ),
 }
 

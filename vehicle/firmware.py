@@ -53,7 +53,7 @@ FIRMWARE_PARAMS = RecordSpec(
         Field("gate_max_update_age", hb.GATE_MAX_UPDATE_AGE, doc="s"),
         Field("gate_max_angle", hb.GATE_MAX_ANGLE, doc="rad"),
         Field("gate_max_speed", hb.GATE_MAX_SPEED, doc="m/s"),
-        Field("min_flying_thrust", 0.5 * hb.G, doc="below this last command, not flying"),
+        Field("min_flying_height", 0.1, doc="m: below this last measured height, not flying"),
         Field("bias_cal_time", 2.0, doc="s of gyro averaging, Sec. V-B"),
         Field("auto_calibrate", True, "?", doc="recalibrate in stationary hover"),
     ],

@@ -6,8 +6,9 @@ emergency step the entry gate checks the estimate (last update < 2 s old, angles
 landing at 1 m/s^2 for sqrt(2 h / a) from the last measured height h, then idle. Whenever the
 cause clears (a fresh command without the flag) control returns to the offboard controller.
 
-Beyond the paper: a vehicle that was not flying when the fault struck (its last command asked for
-less than ``min_flying_thrust``) goes idle instead of taking off on its own.
+Beyond the paper: a vehicle that was not flying when the fault struck (its last measured height
+below ``min_flying_height``) goes idle instead of taking off on its own. Height, not the last
+commanded thrust, decides: a ground station may command little thrust for a moment in flight.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def gate(fw, fp, t: float) -> int:
 
 @jit
 def _enter_emergency(fw, fp, t: float, cause: int) -> None:
-    if fw.cmd_c < fp.min_flying_thrust:
+    if fw.z_meas < fp.min_flying_height:
         transition(fw, t, IDLE, R_NOT_FLYING)
         return
     bad = gate(fw, fp, t)
