@@ -20,14 +20,16 @@ from typing import Any
 
 import numpy as np
 
-from channels.link import LINK, transit
-from vehicle.rng import seed_state
+from channels import keys
 
 _counter = itertools.count()
 
 
 def new_link(seed: int = 0) -> np.ndarray:
     """One LINK record (an array of shape (1,)): no delay, no loss, up."""
+    from channels.link import LINK  # numba is imported only by processes that move messages
+    from vehicle.rng import seed_state
+
     link = LINK.new(1)
     link["rng"][0] = seed_state(int(seed) & 0x7FFFFFFF, 7)
     return link
@@ -90,6 +92,8 @@ class LinkedPublisher:
             self.link["sent"][0] += 1
             self.publisher.put(payload)
             return True
+        from channels.link import transit
+
         d = transit(self.link[0])
         if d < 0.0:
             return False
@@ -145,3 +149,89 @@ class LinkSet:
 
     def pump(self, now: float | None = None) -> int:
         return sum(p.pump(now) for p in self.pubs.values())
+
+
+# ------------------------------------------------------------------- session and key adapters
+# The live processes reach Zenoh through these few names, built on channels.session (the project's
+# session factory and QoS helpers) and channels.keys (the key schema). What they add: a client
+# session that waits a bounded time for its router instead of failing at once, and a
+# drop-on-congestion "stream" publisher for the high-rate latest-value streams (truth, mocap poses,
+# telemetry), which must never block an 800 Hz loop.
+
+CONNECT_TIMEOUT_MS = 10_000
+
+
+def open_session(connect=None, listen=None, mode: str = "client", timeout_ms: int | None = None):
+    """A client session (everything through the router: a dead router is a dead link, the
+    fail-safe's business) that waits up to 10 s for the router and reconnects after a restart."""
+    import json
+
+    import zenoh
+
+    from channels import session as zs
+
+    if mode == "router":
+        return zenoh.open(zs.router_config(listen))
+    cfg = zs.make_config(mode, connect=connect, listen=listen)
+    if mode == "client":
+        cfg.insert_json5("connect/timeout_ms", json.dumps(timeout_ms or CONNECT_TIMEOUT_MS))
+    return zenoh.open(cfg)
+
+
+def cmd_key(arena: str, vid: str) -> str:
+    return keys.cmd(arena, vid)
+
+
+def update_key(arena: str, vid: str) -> str:
+    return keys.update(arena, vid)
+
+
+def truth_key(arena: str, vid: str) -> str:
+    return keys.truth(arena, vid)
+
+
+def telemetry_key(arena: str, vid: str) -> str:
+    return keys.telemetry(arena, vid)
+
+
+def pose_key(arena: str, vid: str) -> str:
+    return keys.mocap(arena, vid)
+
+
+def alive_key(arena: str, vid: str, role: str = "vehicle") -> str:
+    return keys.alive(arena, role, vid)
+
+
+def command_publisher(session, key: str):
+    """Command channel: express, real-time priority, dropped (never queued) on congestion."""
+    from channels import session as zs
+
+    return zs.command_publisher(session, key)
+
+
+def data_publisher(session, key: str):
+    """Data channel (state updates): reliable."""
+    from channels import session as zs
+
+    return zs.data_publisher(session, key)
+
+
+def stream_publisher(session, key: str, express: bool = True):
+    """Latest-value streams (truth, poses, telemetry): dropped under congestion, never blocking."""
+    import zenoh
+
+    from channels import session as zs
+
+    return session.declare_publisher(
+        key,
+        encoding=zs.MSGPACK,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.DATA_HIGH,
+        express=express,
+    )
+
+
+def declare_alive(session, arena: str, vid: str, role: str = "vehicle"):
+    from channels import session as zs
+
+    return zs.declare_alive(session, alive_key(arena, vid, role))

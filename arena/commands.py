@@ -1,0 +1,478 @@
+"""`arena` subcommands of the live fleet: router, vehicle, mocap, offboard, inject, status, up.
+
+Each is a thin shell over its module (vehicle.process, mocap.service, arena.ground, arena.faults,
+arena.launcher); the sessions connect to an explicit endpoint, multicast scouting off, loopback by
+default (principle 6).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import sys
+import time
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+_ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|ws|unixsock-stream)/\S+$")
+_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+def _usage(msg: str):
+    from arena.cli import UsageError
+
+    return UsageError(msg)
+
+
+def _endpoints(value: str | list[str] | None, what: str) -> list[str]:
+    if not value:
+        return []
+    vals = value if isinstance(value, list) else [value]
+    out = []
+    for v in vals:
+        for e in v.split(","):
+            e = e.strip()
+            if not _ENDPOINT.match(e):
+                raise _usage(f"--{what}: {e!r} is not a Zenoh endpoint (e.g. {DEFAULT_ENDPOINT})")
+            out.append(e)
+    return out
+
+
+def _arena_name(a: str) -> str:
+    if not _ID.match(a):
+        raise _usage(f"--arena: {a!r} must be 1-64 letters, digits, '_' or '-'")
+    return a
+
+
+def _tool_session(args):
+    """A short-lived client session for a CLI tool: a one-line error if no router answers."""
+    import zenoh
+
+    from channels import transport as live
+
+    eps = _endpoints(args.connect, "connect")
+    try:
+        return live.open_session(connect=eps, timeout_ms=3000)
+    except zenoh.ZError:
+        raise RouterUnreachable(f"no router answers on {', '.join(eps)}") from None
+
+
+class RouterUnreachable(Exception):
+    pass
+
+
+def _reports_router(func):
+    """Exit 1 with one line (not a traceback) when the router cannot be reached."""
+    import functools
+
+    @functools.wraps(func)
+    def wrapper(args):
+        import zenoh
+
+        try:
+            return func(args)
+        except RouterUnreachable as exc:
+            print(f"arena {args.command}: error: {exc}", file=sys.stderr)
+        except zenoh.ZError as exc:
+            first = str(exc).split(" at ")[0]
+            print(f"arena {args.command}: error: {first}", file=sys.stderr)
+        return 1
+
+    return wrapper
+
+
+def _common(p, connect: bool = True) -> None:
+    if connect:
+        p.add_argument(
+            "--connect",
+            default=DEFAULT_ENDPOINT,
+            metavar="ENDPOINT",
+            help=f"router endpoint (default {DEFAULT_ENDPOINT})",
+        )
+    p.add_argument("--arena", default="fma", help="arena name, the key prefix (default fma)")
+
+
+# ------------------------------------------------------------------------------------- router
+
+
+def cmd_router(args) -> int:
+    from channels.session import run_router
+
+    listen = _endpoints(args.listen, "listen") or [DEFAULT_ENDPOINT]
+    print(f"arena router: listening on {', '.join(listen)}", file=sys.stderr, flush=True)
+    run_router(listen)
+    return 0
+
+
+# ------------------------------------------------------------------------------------ vehicle
+
+
+@_reports_router
+def cmd_vehicle(args) -> int:
+    from vehicle import process
+
+    first = process.auto_id() if args.id == "auto" else args.id
+    if not _ID.match(first):
+        raise _usage(f"--id: {first!r} must be 1-64 letters, digits, '_' or '-' (or auto)")
+    if not 1 <= args.count <= 1000:
+        raise _usage(f"--count must be in 1..1000, got {args.count}")
+    ids = process.hosted_ids(first, args.count)
+    bad = [i for i in ids if not _ID.match(i)]
+    if bad:
+        raise _usage(f"derived id {bad[0]!r} is not valid")
+    connect = _endpoints(args.connect, "connect")
+    fwp = {}
+    if args.cmd_timeout is not None:
+        if not 0.005 <= args.cmd_timeout <= 2.0:
+            raise _usage(f"--cmd-timeout must be in 0.005..2 s, got {args.cmd_timeout}")
+        fwp["cmd_timeout"] = args.cmd_timeout
+    return process.run(
+        ids, connect, _arena_name(args.arena), duration=args.duration, firmware_params=fwp
+    )
+
+
+# -------------------------------------------------------------------------------------- mocap
+
+
+@_reports_router
+def cmd_mocap(args) -> int:
+    from mocap import service
+
+    if not 1.0 <= args.rate <= 2000.0:
+        raise _usage(f"--rate must be in 1..2000 Hz, got {args.rate}")
+    return service.run(
+        _endpoints(args.connect, "connect"),
+        _arena_name(args.arena),
+        rate_hz=args.rate,
+        duration=args.duration,
+    )
+
+
+# ----------------------------------------------------------------------------------- offboard
+
+
+@_reports_router
+def cmd_offboard(args) -> int:
+    from arena import ground
+
+    if not 0.2 <= args.height <= 5.0:
+        raise _usage(f"--height must be in 0.2..5 m, got {args.height}")
+    if not 0.0 <= args.speed <= 5.0:
+        raise _usage(f"--speed must be in 0..5 m/s, got {args.speed}")
+    if not 0.1 <= args.length <= 4.0:
+        raise _usage(f"--length must be in 0.1..4 m, got {args.length}")
+    if not 0.1 <= args.radius <= 3.0:
+        raise _usage(f"--radius must be in 0.1..3 m, got {args.radius}")
+    if not 0.005 <= args.mocap_timeout <= 1.0:
+        raise _usage(f"--mocap-timeout must be in 0.005..1 s, got {args.mocap_timeout}")
+    spec = ground.MissionSpec(
+        mocap_timeout=args.mocap_timeout,
+        kind=args.mission,
+        height=args.height,
+        speed=args.speed,
+        radius=args.radius,
+        length=args.length,
+        retakeoff=not args.no_retakeoff,
+    )
+    return ground.run(
+        _endpoints(args.connect, "connect"), _arena_name(args.arena), spec, duration=args.duration
+    )
+
+
+# ------------------------------------------------------------------------------------- inject
+
+
+@_reports_router
+def cmd_inject(args) -> int:
+    from arena import faults
+
+    arena = _arena_name(args.arena)
+    kind = args.kind
+    target = args.target or ""
+    if kind == "list":
+        s = _tool_session(args)
+        try:
+            time.sleep(0.2)
+            fl = faults.fetch_faults(s, arena, timeout=1.0)
+        finally:
+            s.close()
+        if not fl:
+            print("no active faults")
+        for f in sorted(fl, key=lambda f: f.t):
+            left = f.t + f.duration - time.time()
+            print(
+                f"{f.id}  {f.kind:<13} {f.target or 'all':<8} "
+                f"{'until cleared' if math.isinf(f.duration) else f'{left:.1f} s left'}"
+                f"  ({f.source})"
+            )
+        return 0
+    try:
+        if kind == "clear":
+            # `clear` | `clear v03` | `clear occlude [v03]` | `clear --fault-id ID`
+            ck, ct = "", target
+            if target in faults.KINDS:
+                ck, ct = target, args.extra or ""
+            ev = faults.make_clear(ck, ct, args.fault_id or "", source=args.source)
+        else:
+            if args.extra:
+                raise faults.BadFault(f"unexpected argument {args.extra!r}")
+            ev = faults.make_fault(
+                kind,
+                target,
+                args.duration,
+                delay=(args.ms or 0.0) / 1000.0,
+                jitter=(args.jitter_ms or 0.0) / 1000.0,
+                loss=args.p or 0.0,
+                link=args.link,
+                source=args.source,
+            )
+    except faults.BadFault as exc:
+        raise _usage(str(exc)) from None
+    s = _tool_session(args)
+    try:
+        heard = faults.publish(s, arena, ev, wait=2.0)  # wait for the routes, then put
+        time.sleep(0.05)
+    finally:
+        s.close()
+    if not heard:
+        print("arena inject: warning: no service is listening for faults", file=sys.stderr)
+    if isinstance(ev, faults.Fault):
+        span = "until cleared" if math.isinf(ev.duration) else f"for {ev.duration:g} s"
+        print(f"fault {ev.id}: {ev.kind} {ev.target or 'all'} {span}")
+    else:
+        print("cleared " + (" ".join(x for x in (ev.kind, ev.target, ev.id) if x) or "all faults"))
+    return 0
+
+
+# ------------------------------------------------------------------------------------- status
+
+
+def fleet_status(session, arena: str, listen_s: float = 0.4) -> list[dict]:
+    """Vehicles alive (liveliness), each with its latest telemetry (if any within listen_s)."""
+    import zenoh
+
+    from channels import keys
+    from channels import messages as msg
+
+    sub = session.declare_subscriber(keys.telemetry(arena, "*"), zenoh.handlers.RingChannel(4096))
+    ids = []
+    for rep in session.liveliness().get(keys.alive(arena, "vehicle", "*"), timeout=1.0):
+        if rep.ok is not None:
+            try:
+                role, vid = keys.parse_alive(rep.ok.key_expr)
+            except ValueError:
+                continue
+            ids.append(vid)
+    time.sleep(listen_s)
+    latest: dict[str, msg.Telemetry] = {}
+    while (s := sub.try_recv()) is not None:
+        try:
+            t = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+        except msg.RejectedMessage:
+            continue
+        if t.id not in latest or t.seq > latest[t.id].seq:
+            latest[t.id] = t
+    sub.undeclare()
+    rows = []
+    for vid in sorted(set(ids)):
+        t = latest.get(vid)
+        rows.append(dict(id=vid, telemetry=t))
+    return rows
+
+
+def _fmt_age(a: float) -> str:
+    return "-" if not math.isfinite(a) else f"{a * 1000:.0f} ms" if a < 10 else f"{a:.0f} s"
+
+
+def format_status(rows: list[dict]) -> str:
+    head = f"{'id':<10} {'phase':<16} {'reason':<16} {'cmd age':>9} {'upd age':>9}  position"
+    lines = [head]
+    for r in rows:
+        t = r["telemetry"]
+        if t is None:
+            lines.append(f"{r['id']:<10} {'(no telemetry)':<16}")
+            continue
+        lines.append(
+            f"{r['id']:<10} {t.phase:<16} {t.reason:<16} {_fmt_age(t.cmd_age):>9} "
+            f"{_fmt_age(t.update_age):>9}  ({t.x:+.2f}, {t.y:+.2f}, {t.z:+.2f})"
+        )
+    return "\n".join(lines)
+
+
+@_reports_router
+def cmd_status(args) -> int:
+    s = _tool_session(args)
+    try:
+        time.sleep(0.2)
+        rows = fleet_status(s, _arena_name(args.arena))
+    finally:
+        s.close()
+    if args.json:
+        import json
+
+        out = []
+        for r in rows:
+            t = r["telemetry"]
+            d = {"id": r["id"]}
+            if t is not None:
+                d.update(
+                    phase=t.phase,
+                    reason=t.reason,
+                    cmd_age=t.cmd_age,
+                    update_age=t.update_age,
+                    x=t.x,
+                    y=t.y,
+                    z=t.z,
+                )
+                d = {
+                    k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                    for k, v in d.items()
+                }
+            out.append(d)
+        print(json.dumps(out))
+    else:
+        print(format_status(rows) if rows else "no vehicles alive")
+    return 0
+
+
+# ----------------------------------------------------------------------------------------- up
+
+
+def cmd_up(args) -> int:
+    from arena import launcher
+
+    if not 0 <= args.vehicles <= 200:
+        raise _usage(f"--vehicles must be in 0..200, got {args.vehicles}")
+    if not 1 <= args.port <= 65535:
+        raise _usage(f"--port must be in 1..65535, got {args.port}")
+    return launcher.up(
+        vehicles=args.vehicles,
+        port=args.port,
+        arena=_arena_name(args.arena),
+        mission=args.mission,
+        speed=args.speed,
+        per_process=args.per_process,
+        dashboard=not args.no_dashboard,
+        duration=args.duration,
+        dashboard_port=args.dashboard_port,
+    )
+
+
+# ------------------------------------------------------------------------------------ register
+
+
+def register(sub) -> None:
+    p = sub.add_parser("router", help="run a Zenoh router (no zenohd needed)")
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on, e.g. {DEFAULT_ENDPOINT} (repeatable)",
+    )
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("vehicle", help="run simulated vehicle(s) in real time at 800 Hz")
+    p.add_argument("--id", default="v01", help="vehicle id, or 'auto' (from the container host)")
+    p.add_argument("--count", type=int, default=1, help="host K vehicles: ids follow --id")
+    p.add_argument(
+        "--cmd-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="command-channel timeout of the firmware, s (default 0.05, FIRMWARE_PARAMS)",
+    )
+    p.add_argument("--duration", type=float, default=0.0, help="stop after S s (0: run on)")
+    _common(p)
+    p.set_defaults(func=cmd_vehicle)
+
+    p = sub.add_parser("mocap", help="run the motion-capture service (200 Hz poses)")
+    p.add_argument("--rate", type=float, default=200.0, help="frames per second")
+    p.add_argument("--duration", type=float, default=0.0)
+    _common(p)
+    p.set_defaults(func=cmd_mocap)
+
+    p = sub.add_parser("offboard", help="run the ground station (estimator + controller)")
+    p.add_argument(
+        "--mission",
+        choices=("hover", "circle", "line"),
+        default="hover",
+        help="hover grid (default), circles or shuttle lines",
+    )
+    p.add_argument("--speed", type=float, default=1.0, help="m/s on circles / lines")
+    p.add_argument("--height", type=float, default=1.0, help="flight height, m")
+    p.add_argument("--radius", type=float, default=0.6, help="circle radius, m")
+    p.add_argument("--length", type=float, default=1.0, help="line length, m")
+    p.add_argument(
+        "--no-retakeoff", action="store_true", help="stay on the floor after an emergency landing"
+    )
+    p.add_argument(
+        "--mocap-timeout",
+        type=float,
+        default=0.05,
+        metavar="S",
+        help="no frame for S s: mocap lost, commands carry the flag (default 0.05; sim 0.02)",
+    )
+    p.add_argument("--duration", type=float, default=0.0)
+    _common(p)
+    p.set_defaults(func=cmd_offboard)
+
+    p = sub.add_parser(
+        "inject",
+        help="inject or clear a fault",
+        description="kinds: mocap-outage, mocap-crash, occlude ID, cmd-cut ID, data-cut ID, "
+        "latency ID --ms M, loss ID --p P, kill ID; clear [KIND] [ID]; list",
+    )
+    p.add_argument(
+        "kind",
+        choices=(
+            "mocap-outage",
+            "mocap-crash",
+            "occlude",
+            "cmd-cut",
+            "data-cut",
+            "latency",
+            "loss",
+            "kill",
+            "clear",
+            "list",
+        ),
+    )
+    p.add_argument("target", nargs="?", default="", help="vehicle id (or, for clear, a kind)")
+    p.add_argument("extra", nargs="?", default="", help="for clear KIND ID: the id")
+    p.add_argument(
+        "--for",
+        dest="duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="duration, s (default: until cleared)",
+    )
+    p.add_argument("--ms", type=float, default=None, help="latency: added delay, ms")
+    p.add_argument("--jitter-ms", type=float, default=None, help="latency: jitter, ms")
+    p.add_argument("--p", type=float, default=None, help="loss: drop probability")
+    p.add_argument(
+        "--link",
+        choices=("cmd", "data", "both"),
+        default="cmd",
+        help="latency / loss: which link (default cmd)",
+    )
+    p.add_argument("--fault-id", default="", help="clear: one fault by id")
+    p.add_argument("--source", choices=("cli", "dashboard", "campaign", "test"), default="cli")
+    _common(p)
+    p.set_defaults(func=cmd_inject)
+
+    p = sub.add_parser("status", help="table of live vehicles (liveliness + telemetry)")
+    p.add_argument("--json", action="store_true")
+    _common(p)
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("up", help="start router, mocap, offboard and N vehicles; supervise")
+    p.add_argument("--vehicles", type=int, default=6)
+    p.add_argument("--port", type=int, default=7447)
+    p.add_argument("--mission", choices=("hover", "circle", "line"), default="circle")
+    p.add_argument("--speed", type=float, default=1.0)
+    p.add_argument("--per-process", type=int, default=1, help="vehicles hosted per process")
+    p.add_argument("--no-dashboard", action="store_true")
+    p.add_argument("--dashboard-port", type=int, default=8080, help="dashboard HTTP port")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after S s (0: until Ctrl-C)")
+    p.add_argument("--arena", default="fma")
+    p.set_defaults(func=cmd_up)

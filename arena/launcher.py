@@ -1,0 +1,208 @@
+"""`arena up`: the whole live arena as separate OS processes, supervised.
+
+Router first (we wait until its port accepts connections), then the mocap service, the ground
+station, N vehicles (``--per-process K`` hosts K per process) and the dashboard if that module is
+installed. Every child runs in its own process group and is asked (Linux ``PR_SET_PDEATHSIG``) to
+receive SIGTERM if the launcher itself dies, so no orphan survives. A child that exits while the
+arena is up is reported on stderr with its exit status; Ctrl-C or SIGTERM stops every child (SIGTERM
+to its group, SIGKILL after a grace period).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+GRACE = 5.0  # s between SIGTERM and SIGKILL on shutdown
+
+
+def _pdeathsig() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen | None = None
+    reported: bool = False
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid if self.proc else -1
+
+
+# `python -m arena.cli` would run the CLI module as __main__, a second copy whose UsageError is
+# not the one subcommands raise; import it by name instead.
+ARENA = [sys.executable, "-c", "import sys; from arena.cli import main; sys.exit(main())"]
+
+
+def arena_argv(*args: str) -> list[str]:
+    return [*ARENA, *args]
+
+
+def spawn(child: Child, env: dict | None = None, stdout=None, stderr=None) -> Child:
+    child.proc = subprocess.Popen(
+        child.argv,
+        start_new_session=True,  # own session and process group
+        preexec_fn=_pdeathsig if sys.platform.startswith("linux") else None,
+        env=env,
+        stdout=stdout,
+        stderr=stderr,
+    )
+    return child
+
+
+def stop_group(proc: subprocess.Popen, grace: float = GRACE) -> int | None:
+    """SIGTERM the child's process group, SIGKILL it after ``grace`` s; its exit status."""
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            pass
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)  # whatever is left in the group
+    except (ProcessLookupError, PermissionError):
+        pass
+    try:
+        return proc.wait(2.0)
+    except subprocess.TimeoutExpired:
+        return None
+
+
+def wait_port(host: str, port: int, timeout: float = 10.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return True
+        except OSError:
+            time.sleep(0.05)
+    return False
+
+
+def plan(
+    vehicles: int,
+    port: int,
+    arena: str = "fma",
+    mission: str = "circle",
+    speed: float = 1.0,
+    per_process: int = 1,
+    dashboard: bool = True,
+    dashboard_port: int = 8080,
+) -> list[Child]:
+    """The children of `arena up`, in start order."""
+    ep = f"tcp/127.0.0.1:{port}"
+    common = ["--connect", ep, "--arena", arena]
+    kids = [
+        Child("router", arena_argv("router", "--listen", ep)),
+        Child("mocap", arena_argv("mocap", *common)),
+        Child(
+            "offboard", arena_argv("offboard", "--mission", mission, "--speed", str(speed), *common)
+        ),
+    ]
+    per = max(1, per_process)
+    n = 0
+    while n < vehicles:
+        k = min(per, vehicles - n)
+        vid = f"v{n + 1:02d}"
+        name = vid if k == 1 else f"{vid}+{k - 1}"
+        kids.append(
+            Child(f"vehicle {name}", arena_argv("vehicle", "--id", vid, "--count", str(k), *common))
+        )
+        n += k
+    if dashboard and _has_dashboard():
+        kids.append(
+            Child("dashboard", arena_argv("dashboard", "--port", str(dashboard_port), *common))
+        )
+    return kids
+
+
+def _has_dashboard() -> bool:
+    try:
+        return importlib.util.find_spec("dashboard.command") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def up(
+    vehicles: int = 6,
+    port: int = 7447,
+    arena: str = "fma",
+    mission: str = "circle",
+    speed: float = 1.0,
+    per_process: int = 1,
+    dashboard: bool = True,
+    duration: float = 0.0,
+    log=sys.stderr,
+    dashboard_port: int = 8080,
+) -> int:
+    kids = plan(vehicles, port, arena, mission, speed, per_process, dashboard, dashboard_port)
+    stop = {"sig": 0}
+
+    def _on_signal(signum, frame):
+        stop["sig"] = signum
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    status = 0
+    started: list[Child] = []
+    try:
+        router = spawn(kids[0])
+        started.append(router)
+        if not wait_port("127.0.0.1", port, 15.0):
+            print(f"arena up: router did not open port {port}", file=log, flush=True)
+            return 1
+        for c in kids[1:]:
+            if stop["sig"]:
+                break
+            started.append(spawn(c))
+        print(
+            f"arena up: {len(started)} processes on tcp/127.0.0.1:{port} "
+            f"({vehicles} vehicles, mission {mission}); Ctrl-C stops all",
+            file=log,
+            flush=True,
+        )
+        t_end = time.monotonic() + duration if duration > 0 else None
+        while not stop["sig"]:
+            time.sleep(0.2)
+            for c in started:
+                rc = c.proc.poll()
+                if rc is not None and not c.reported:
+                    c.reported = True
+                    status = 1
+                    how = f"killed by signal {-rc}" if rc < 0 else f"exited with status {rc}"
+                    print(f"arena up: {c.name} (pid {c.pid}) {how}", file=log, flush=True)
+            if all(c.reported for c in started):
+                print("arena up: every process has exited", file=log, flush=True)
+                break
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+    finally:
+        # vehicles first (so their last telemetry goes out), the router last
+        for c in reversed(started):
+            if c.proc.poll() is None:
+                try:
+                    os.killpg(c.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        for c in reversed(started):
+            stop_group(c.proc)
+        for s, h in old.items():
+            signal.signal(s, h)
+        print("arena up: stopped", file=log, flush=True)
+    return status if not stop["sig"] else 0

@@ -1,0 +1,93 @@
+"""Takeover latency of the live fleet: from the last command received to the emergency controller.
+
+Flies N vehicles, then cuts one vehicle's command link through the fault API R times (clearing it
+after each takeover). Onboard latency = time of the emergency transition minus the time the last
+command was accepted, both on the vehicle's clock (Telemetry.t - cmd_age). Wall latency = fault
+published -> emergency seen in telemetry (adds the fault's propagation and the 40 Hz telemetry).
+Also kills the mocap service (SIGKILL) once and times kill -> every vehicle in emergency.
+
+    .venv/bin/python bench/bench_takeover.py --vehicles 3 --repeats 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import numpy as np  # noqa: E402
+
+from arena import faults  # noqa: E402
+from tests.live_helpers import LiveArena  # noqa: E402
+
+
+def _emergency_since(arena, vid, t_min):
+    for tr in arena.tel[vid].transitions:
+        if tr.dst == "emergency_hover" and tr.t > t_min:
+            return tr
+    return None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicles", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=10)
+    a = ap.parse_args(argv)
+    arena = LiveArena(Path(tempfile.mkdtemp(prefix="bench-takeover-")))
+    onboard, wall = [], []
+    try:
+        ids = arena.start_fleet(a.vehicles, "hover")
+        arena.wait(lambda: arena.all_flying(ids), 90.0, "fleet flying")
+        time.sleep(1.0)
+        for r in range(a.repeats):
+            vid = ids[r % len(ids)]
+            arena.pump()
+            t_min = arena.tel[vid].t
+            t_pub = time.monotonic()
+            f = faults.inject(arena.session, arena.arena, "cmd-cut", vid, source="test")
+            arena.wait(
+                lambda v=vid, t=t_min: _emergency_since(arena, v, t) is not None, 10.0, "takeover"
+            )
+            wall.append(time.monotonic() - t_pub)
+            tr = _emergency_since(arena, vid, t_min)
+            tel = arena.tel[vid]
+            t_last_cmd = tel.t - tel.cmd_age
+            onboard.append(tr.t - t_last_cmd)
+            faults.clear(arena.session, arena.arena, fault_id=f.id, source="test")
+            arena.wait(lambda v=vid: arena.tel[v].phase == "offboard", 10.0, "recovery")
+            time.sleep(0.5)
+        ob, wl = np.array(onboard) * 1e3, np.array(wall) * 1e3
+        print(
+            f"command-link cut, {len(ob)} takeovers: last command -> emergency (onboard clock)"
+            f" mean {ob.mean():.1f} ms, min {ob.min():.1f}, max {ob.max():.1f}"
+            f" (firmware cmd_timeout is 50 ms)"
+        )
+        print(
+            f"fault published -> emergency seen in telemetry: p50 {np.percentile(wl, 50):.0f} ms,"
+            f" max {wl.max():.0f} ms"
+        )
+        arena.pump()
+        t_min = {v: arena.tel[v].t for v in ids}
+        t_kill = time.monotonic()
+        arena.kill("mocap", signal.SIGKILL)
+        arena.wait(
+            lambda: all(_emergency_since(arena, v, t_min[v]) is not None for v in ids),
+            10.0,
+            "mocap takeover",
+        )
+        print(
+            f"mocap killed (SIGKILL) -> all {len(ids)} vehicles in emergency (seen in telemetry):"
+            f" {(time.monotonic() - t_kill) * 1e3:.0f} ms"
+        )
+    finally:
+        arena.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+# The live arena as containers: one image, one service per role.
+#   docker compose -f docker/compose.yaml up --build --scale vehicle=12
+# Each vehicle replica takes its id from its container (`--id auto`: replica n -> v<n>), so any
+# --scale gives distinct ids with no hand editing. Inside the compose network the router listens on
+# every interface of its container; only the dashboard's port is published, on loopback.
+name: zenoh-arena
+
+services:
+  router:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    image: zenoh-arena:latest
+    command: ["arena", "router", "--listen", "tcp/0.0.0.0:7447"]
+    restart: unless-stopped
+
+  mocap:
+    image: zenoh-arena:latest
+    command: ["arena", "mocap", "--connect", "tcp/router:7447"]
+    depends_on: ["router"]
+    restart: unless-stopped
+
+  offboard:
+    image: zenoh-arena:latest
+    command: ["arena", "offboard", "--mission", "circle", "--speed", "1.0", "--connect", "tcp/router:7447"]
+    depends_on: ["router"]
+    restart: unless-stopped
+
+  dashboard:
+    image: zenoh-arena:latest
+    command: ["arena", "dashboard", "--host", "0.0.0.0", "--port", "8080", "--connect", "tcp/router:7447"]
+    depends_on: ["router"]
+    ports: ["127.0.0.1:8080:8080"]
+    restart: unless-stopped
+
+  vehicle:
+    image: zenoh-arena:latest
+    command: ["arena", "vehicle", "--id", "auto", "--connect", "tcp/router:7447"]
+    depends_on: ["router"]
+    restart: unless-stopped

@@ -1,0 +1,579 @@
+"""The vehicle process: K simulated quadrocopters (plant + firmware) in real time at 800 Hz.
+
+The loop is the thin shell of principle 3 around the very functions the lockstep simulator runs
+(:func:`vehicle.onboard.cycle`, :func:`vehicle.firmware.receive_command` / ``receive_update``):
+
+* every 1.25 ms against ``time.monotonic`` (sleep to the next deadline; a step that starts more than
+  one period after its deadline is *late* and counted);
+* drain the command and state-update channels (Zenoh ring handlers, never a callback), decode with
+  :func:`channels.messages.decode` (a payload that fails is counted in ``rejected_decode``) and hand
+  the values to the firmware, which counts NaN / out-of-range / stale ones itself;
+* one compiled call steps every hosted vehicle (inputs in, firmware, plant);
+* truth pose at 200 Hz (for the mocap service), telemetry at 40 Hz, one liveliness token each.
+
+Vehicles power on resting on the floor, idle, and calibrate their gyros for 2 s (Sec. V-B); commands
+that arrive before the calibration ends are not applied. Zenoh is imported only by :func:`run`.
+"""
+
+from __future__ import annotations
+
+import gc
+import hashlib
+import math
+import os
+import re
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from channels import messages as msg
+from vehicle import firmware, plant
+from vehicle.jit import jit
+from vehicle.onboard import cycle
+from vehicle.phases import IDLE, PHASES, REASONS
+from vehicle.rng import seed_state
+
+DT = 1.25e-3
+TRUTH_EVERY = 4  # steps: 200 Hz
+TELEMETRY_EVERY = 20  # steps: 40 Hz
+FAULT_EVERY = 40  # steps: 20 Hz
+TELEMETRY_TRANSITIONS = 8
+RESYNC_BEHIND = 0.25  # s: further behind than this, the schedule is re-anchored (counted)
+
+# inbox rows: (vehicle index, seq, 10 values, flag)
+CMD_COLS = 8  # idx, seq, c, p, q, r, mocap_ok, unused
+UPD_COLS = 13  # idx, seq, x, y, z, vx, vy, vz, phi, theta, psi, stationary, unused
+INBOX = 256
+
+
+# ----------------------------------------------------------------------------------- identities
+
+
+def hosted_ids(first: str, count: int = 1) -> list[str]:
+    """The ids of K hosted vehicles derived from the first: v01, count 3 -> v01, v02, v03."""
+    if count < 1:
+        raise ValueError("count must be >= 1")
+    m = re.fullmatch(r"(.*?)(\d+)", first)
+    if m is None:
+        return [first] if count == 1 else [f"{first}-{i + 1:02d}" for i in range(count)]
+    prefix, num = m.groups()
+    width = len(num)
+    return [f"{prefix}{int(num) + i:0{width}d}" for i in range(count)]
+
+
+def auto_id(hostname: str | None = None, resolve: bool = True) -> str:
+    """An id for ``--id auto``, distinct per container without hand editing.
+
+    Docker Compose names replicas ``<project>-<service>-<n>``, and its embedded DNS server answers
+    the reverse (PTR) lookup of a container's own address with that name, so replica n becomes
+    ``v<n>`` (two digits) — ``docker compose up --scale vehicle=12`` gives v01..v12. The lookup asks
+    the resolver of /etc/resolv.conf directly (``gethostbyaddr`` would read /etc/hosts, which
+    only knows the container id). Failing that, a hostname ending in digits gives ``v<digits>``,
+    anything else the sanitised hostname itself (a container id is unique).
+    """
+    host = hostname or socket.gethostname()
+    if resolve:
+        name = _replica_name(host)
+        m = re.fullmatch(r".*-(\d+)", name.split(".")[0]) if name else None
+        if m:
+            return f"v{int(m.group(1)):02d}"
+    m = re.fullmatch(r"[A-Za-z_\-]*?-?(\d+)", host)
+    if m:
+        return f"v{int(m.group(1)):02d}"
+    clean = re.sub(r"[^A-Za-z0-9_\-]", "-", host)[:64].strip("-")
+    return clean or "v01"
+
+
+def _replica_name(host: str, timeout: float = 1.0) -> str:
+    """PTR name of this host's address from the configured DNS server, or ""."""
+    try:
+        addr = socket.gethostbyname(host)
+        if addr.startswith("127."):
+            return ""
+        ns = None
+        with open("/etc/resolv.conf") as f:
+            for line in f:
+                parts = line.split()
+                if len(parts) >= 2 and parts[0] == "nameserver":
+                    ns = parts[1]
+                    break
+        if ns is None:
+            return ""
+        return _ptr_query(ns, addr, timeout)
+    except (OSError, ValueError):
+        return ""
+
+
+def _ptr_query(ns: str, addr: str, timeout: float) -> str:
+    """A minimal DNS PTR query (RFC 1035) over UDP: the first answer's name, or ""."""
+    import struct
+
+    qname = ".".join(reversed(addr.split("."))) + ".in-addr.arpa"
+    qid = os.getpid() & 0xFFFF
+    q = struct.pack(">HHHHHH", qid, 0x0100, 1, 0, 0, 0)
+    q += b"".join(bytes([len(p)]) + p.encode() for p in qname.split(".")) + b"\0"
+    q += struct.pack(">HH", 12, 1)  # PTR, IN
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(timeout)
+        s.sendto(q, (ns, 53))
+        data, _ = s.recvfrom(2048)
+    rid, flags, qd, an = struct.unpack(">HHHH", data[:8])
+    if rid != qid or an == 0 or flags & 0x000F:
+        return ""
+
+    def name_at(off: int) -> tuple[str, int]:
+        labels, jumped, end = [], False, off
+        for _ in range(64):
+            n = data[off]
+            if n == 0:
+                off += 1
+                break
+            if n & 0xC0 == 0xC0:
+                if not jumped:
+                    end = off + 2
+                jumped = True
+                off = ((n & 0x3F) << 8) | data[off + 1]
+                continue
+            labels.append(data[off + 1 : off + 1 + n].decode(errors="replace"))
+            off += 1 + n
+        return ".".join(labels), (end if jumped else off)
+
+    off = 12
+    for _ in range(qd):
+        _, off = name_at(off)
+        off += 4
+    _, off = name_at(off)  # answer owner name
+    rtype, _, _, rdlen = struct.unpack(">HHIH", data[off : off + 10])
+    if rtype != 12:
+        return ""
+    name, _ = name_at(off + 10)
+    return name
+
+
+def id_number(vid: str) -> int:
+    """The trailing number of an id (v07 -> 7), else a stable hash."""
+    m = re.search(r"(\d+)$", vid)
+    if m:
+        return int(m.group(1))
+    return int.from_bytes(hashlib.sha1(vid.encode()).digest()[:4], "little")
+
+
+def spawn_position(vid: str) -> tuple[float, float]:
+    """Where a vehicle powers on: a 4 x 4 grid of 2 m pitch, then the same grid offset by 1 m
+    (32 pads inside the 10 x 10 m arena); v01 on the first pad."""
+    j = (id_number(vid) - 1) % 32
+    layer, j = divmod(j, 16)
+    x = -3.0 + 2.0 * (j % 4) + layer
+    y = -3.0 + 2.0 * (j // 4) + layer
+    return x, y
+
+
+# ------------------------------------------------------------------------------------- kernels
+
+
+@jit
+def step_hosted(fw, fp, ps, pp, alive, t, cmds, n_cmd, upds, n_upd, accepted) -> None:
+    """Inputs in (validated and counted by the firmware), then one onboard cycle per live vehicle.
+
+    One compiled call for all hosted vehicles: passing whole arrays costs ~1 us, single records ~10.
+    """
+    for j in range(n_cmd):
+        i = int(cmds[j, 0])
+        row = cmds[j]
+        accepted[j] = firmware.receive_command(
+            fw[i], fp[i], int(row[1]), row[2], row[3], row[4], row[5], row[6] > 0.5, t
+        )
+    for j in range(n_upd):
+        i = int(upds[j, 0])
+        u = upds[j]
+        firmware.receive_update(
+            fw[i], fp[i], int(u[1]), u[2], u[3], u[4], u[5], u[6], u[7], u[8], u[9], u[10],
+            u[11] > 0.5, t,
+        )  # fmt: skip
+    for i in range(fw.shape[0]):
+        if alive[i]:
+            cycle(fw[i], fp[i], ps[i], pp[i], t)
+
+
+def new_fleet(
+    ids: list[str], firmware_params: dict | None = None, **plant_params
+) -> tuple[np.ndarray, ...]:
+    """(fw, fp, ps, pp) for vehicles powered on, resting on their pads, idle."""
+    k = len(ids)
+    fw, fp = firmware.new(k, **(firmware_params or {}))
+    pp = plant.PLANT_PARAMS.new(k, **plant_params)
+    ps = plant.hover_state(k, 0.0)
+    ps["on_floor"] = True
+    for i, vid in enumerate(ids):
+        x, y = spawn_position(vid)
+        ps["pos"][i] = (x, y, 0.0)
+        ps["rng"][i] = seed_state(id_number(vid) & 0x7FFFFFFF, 1)
+    return fw, fp, ps, pp
+
+
+# --------------------------------------------------------------------------------- the process
+
+
+@dataclass
+class Hosted:
+    """Per-vehicle shell state (counters the firmware does not keep)."""
+
+    vid: str
+    index: int
+    rejected_decode: int = 0
+    cmd_latency_ms: float = math.nan
+    truth_seq: int = 0
+    tel_seq: int = 0
+    alive: bool = True
+    held_cmds: int = 0  # commands that arrived during the power-on calibration
+    n_transitions: int = 0
+    transitions: list = field(default_factory=list)
+
+
+TEL_COLS = 18
+
+
+@jit
+def pack_telemetry(fw, i, t, out) -> None:
+    """The numbers of one vehicle's telemetry into out (TEL_COLS,): one call, no record access."""
+    r = fw[i]
+    out[0] = r.phase
+    out[1] = r.reason
+    out[2] = r.pos_hat[0]
+    out[3] = r.pos_hat[1]
+    out[4] = r.pos_hat[2]
+    out[5] = r.v_hat[0]
+    out[6] = r.v_hat[1]
+    out[7] = r.v_hat[2]
+    out[8] = r.phi_hat
+    out[9] = r.theta_hat
+    out[10] = r.psi_hat
+    out[11] = t - r.t_cmd
+    out[12] = t - r.t_update
+    out[13] = 1.0 if r.cmd_mocap_ok else 0.0
+    out[14] = r.rejected_cmd
+    out[15] = r.rejected_update
+    out[16] = r.stale_cmd
+    out[17] = r.n_transitions + (0.5 if r.poweron_cal_done else 0.0)
+
+
+@jit
+def pack_truth(ps, out) -> None:
+    """(x, y, z, qw, qx, qy, qz, vx, vy, vz) of every plant into out (K, 10), speeds clamped."""
+    for i in range(ps.shape[0]):
+        r = ps[i]
+        for j in range(3):
+            out[i, j] = r.pos[j]
+            out[i, 7 + j] = min(max(r.vel[j], -msg.MAX_SPEED), msg.MAX_SPEED)
+        for j in range(4):
+            out[i, 3 + j] = r.quat[j]
+
+
+def telemetry(
+    h: Hosted, fw: np.ndarray, t: float, steps: int, late: int, buf: np.ndarray | None = None
+) -> msg.Telemetry:
+    buf = np.empty(TEL_COLS) if buf is None else buf
+    pack_telemetry(fw, h.index, t, buf)
+    (ph, rs, x, y, z, vx, vy, vz, phi, theta, psi, cmd_age, upd_age, ok, rc, ru, sc, nt) = (
+        buf.tolist()
+    )
+    phase = int(ph)
+    reason = REASONS[int(rs)]
+    n = int(nt)
+    if phase == IDLE and nt - n == 0.0:
+        reason = "calibrating"
+    if n != h.n_transitions:  # the log changed: rebuild the (cached) list
+        h.n_transitions = n
+        h.transitions = [
+            msg.Transition(t=tt, src=PHASES[a], dst=PHASES[b], reason=REASONS[r])
+            for tt, a, b, r in firmware.transitions(fw[h.index])[-TELEMETRY_TRANSITIONS:]
+        ]
+    return msg.Telemetry(
+        seq=h.tel_seq,
+        id=h.vid,
+        t=t,
+        phase=PHASES[phase],
+        reason=reason,
+        x=x,
+        y=y,
+        z=z,
+        vx=vx,
+        vy=vy,
+        vz=vz,
+        phi=phi,
+        theta=theta,
+        psi=psi,
+        cmd_age=cmd_age,
+        update_age=upd_age,
+        mocap_ok=ok > 0.5,
+        rejected_cmd=int(rc),
+        rejected_update=int(ru),
+        rejected_decode=h.rejected_decode,
+        stale_cmd=int(sc),
+        steps=steps,
+        late_steps=late,
+        cmd_latency_ms=h.cmd_latency_ms,
+        transitions=h.transitions,
+    )
+
+
+def truth(h: Hosted, row: list, t: float) -> msg.Truth:
+    x, y, z, qw, qx, qy, qz, vx, vy, vz = row
+    return msg.Truth(
+        seq=h.truth_seq, t=t, x=x, y=y, z=z, qw=qw, qx=qx, qy=qy, qz=qz, vx=vx, vy=vy, vz=vz
+    )
+
+
+def warm_up() -> None:
+    """Compile (or load from cache) the kernel before the clock starts."""
+    fw, fp, ps, pp = new_fleet(["v01"])
+    cmds = np.zeros((INBOX, CMD_COLS))
+    upds = np.zeros((INBOX, UPD_COLS))
+    acc = np.zeros(INBOX, dtype=np.bool_)
+    step_hosted(fw, fp, ps, pp, np.ones(1, np.bool_), 0.0, cmds, 0, upds, 0, acc)
+    pack_truth(ps, np.zeros((1, 10)))
+    msg.encode(telemetry(Hosted("v01", 0), fw, 0.0, 0, 0))
+    from channels.transport import LinkedPublisher, set_link
+
+    class _Null:
+        def put(self, payload):
+            pass
+
+    lp = LinkedPublisher(_Null())  # compile the link model before it is first needed
+    set_link(lp.link, loss=0.5, delay=0.001)
+    lp.put(b"x", 0.0)
+    lp.pump(1.0)
+
+
+class _Stop(Exception):
+    pass
+
+
+def run(
+    ids: list[str],
+    connect: list[str] | None,
+    arena: str = "fma",
+    duration: float = 0.0,
+    listen: list[str] | None = None,
+    log=sys.stderr,
+    firmware_params: dict | None = None,
+) -> int:
+    """Run the hosted vehicles until SIGINT/SIGTERM (or ``duration`` s, if > 0).
+
+    ``firmware_params`` overrides FIRMWARE_PARAMS fields (e.g. ``cmd_timeout``) for every vehicle.
+    """
+    import zenoh
+
+    from arena.faults import FaultBoard
+    from channels import transport as live
+    from channels.transport import LinkedPublisher, LinkSet, reset_link, set_link
+
+    warm_up()
+    k = len(ids)
+    fw, fp, ps, pp = new_fleet(ids, firmware_params)
+    alive = np.ones(k, dtype=np.bool_)
+    hosted = [Hosted(vid, i) for i, vid in enumerate(ids)]
+
+    session = live.open_session(connect=connect, listen=listen)
+    cmd_subs, upd_subs, truth_pubs, tokens = [], [], [], []
+    links = LinkSet()
+    for vid in ids:
+        cmd_subs.append(
+            session.declare_subscriber(live.cmd_key(arena, vid), zenoh.handlers.RingChannel(64))
+        )
+        upd_subs.append(
+            session.declare_subscriber(live.update_key(arena, vid), zenoh.handlers.RingChannel(16))
+        )
+        truth_pubs.append(live.stream_publisher(session, live.truth_key(arena, vid)))
+        links.add(
+            vid,
+            "telemetry",
+            LinkedPublisher(
+                live.stream_publisher(session, live.telemetry_key(arena, vid), express=False)
+            ),
+        )
+        tokens.append(live.declare_alive(session, arena, vid))
+    faults = FaultBoard(session, arena, serve=False)
+
+    stop = {"flag": False}
+
+    def _on_signal(signum, frame):
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    cmds = np.zeros((INBOX, CMD_COLS))
+    upds = np.zeros((INBOX, UPD_COLS))
+    accepted = np.zeros(INBOX, dtype=np.bool_)
+    truth_buf = np.zeros((k, 10))
+    tel_buf = np.zeros(TEL_COLS)
+    # numba and zenoh leave ~10^5 long-lived objects: a full collection of them takes 20-50 ms,
+    # as long as the command timeout. Freeze them so the cyclic GC never walks them again.
+    gc.collect()
+    gc.freeze()
+    cmd_sent_ns = [0] * INBOX
+    cmd_owner = [None] * INBOX
+    steps = late = resyncs = 0
+    t0 = time.monotonic()
+    mono = time.monotonic
+    sleep = time.sleep
+    decode = msg.decode
+    Command, StateUpdate, Rejected = msg.Command, msg.StateUpdate, msg.RejectedMessage
+    print(
+        f"arena vehicle: {', '.join(ids)} on {connect or listen} (arena {arena})",
+        file=log,
+        flush=True,
+    )
+    try:
+        while not stop["flag"]:
+            deadline = t0 + steps * DT
+            now = mono()
+            if now < deadline:
+                sleep(deadline - now)
+                now = mono()
+            behind = now - deadline
+            if behind > DT:
+                late += 1
+                if behind > RESYNC_BEHIND:  # suspended or starved: re-anchor, do not sprint
+                    t0 = now - steps * DT
+                    resyncs += 1
+            t = steps * DT
+            # ------------------------------------------------------------ inputs
+            n_cmd = n_upd = 0
+            for i in range(k):
+                if not alive[i]:
+                    continue
+                h = hosted[i]
+                sub = cmd_subs[i]
+                while n_cmd < INBOX:
+                    s = sub.try_recv()
+                    if s is None:
+                        break
+                    try:
+                        c = decode(s.payload.to_bytes(), Command)
+                    except Rejected:
+                        h.rejected_decode += 1
+                        continue
+                    if not fw["poweron_cal_done"][i]:
+                        h.held_cmds += 1  # calibrating on the floor: not yet
+                        continue
+                    row = cmds[n_cmd]
+                    row[0] = i
+                    row[1] = c.seq
+                    row[2] = c.c
+                    row[3] = c.p
+                    row[4] = c.q
+                    row[5] = c.r
+                    row[6] = 1.0 if c.mocap_ok else 0.0
+                    cmd_sent_ns[n_cmd] = c.sent_ns
+                    cmd_owner[n_cmd] = h
+                    n_cmd += 1
+                sub = upd_subs[i]
+                while n_upd < INBOX:
+                    s = sub.try_recv()
+                    if s is None:
+                        break
+                    try:
+                        u = decode(s.payload.to_bytes(), StateUpdate)
+                    except Rejected:
+                        h.rejected_decode += 1
+                        continue
+                    row = upds[n_upd]
+                    row[0] = i
+                    row[1] = u.seq
+                    row[2] = u.x
+                    row[3] = u.y
+                    row[4] = u.z
+                    row[5] = u.vx
+                    row[6] = u.vy
+                    row[7] = u.vz
+                    row[8] = u.phi
+                    row[9] = u.theta
+                    row[10] = u.psi
+                    row[11] = 1.0 if u.stationary else 0.0
+                    n_upd += 1
+            # ------------------------------------------------------------ one step, all vehicles
+            step_hosted(fw, fp, ps, pp, alive, t, cmds, n_cmd, upds, n_upd, accepted)
+            if n_cmd:
+                now_ns = time.time_ns()
+                for j in range(n_cmd):
+                    if accepted[j] and cmd_sent_ns[j] > 0:
+                        h = cmd_owner[j]
+                        h.cmd_latency_ms = (now_ns - cmd_sent_ns[j]) / 1e6
+            steps += 1
+            # ------------------------------------------------------------ outputs
+            # truth at 200 Hz, each vehicle on its own step of the 4 (no burst of K puts)
+            slot = steps % TRUTH_EVERY
+            if slot < k:
+                pack_truth(ps, truth_buf)
+                for i in range(slot, k, TRUTH_EVERY):
+                    if alive[i]:
+                        h = hosted[i]
+                        h.truth_seq += 1
+                        truth_pubs[i].put(msg.encode(truth(h, truth_buf[i].tolist(), t)))
+            for i in range(k):
+                # each vehicle on its own step of the 20: the K messages spread over the period
+                if alive[i] and (steps + i) % TELEMETRY_EVERY == 0:
+                    h = hosted[i]
+                    h.tel_seq += 1
+                    links.get(h.vid, "telemetry").put(
+                        msg.encode(telemetry(h, fw, t, steps, late, tel_buf)), now
+                    )
+            links.pump(now)
+            if steps % FAULT_EVERY == 0 and faults.poll():
+                for h in hosted:
+                    st = faults.table.link_state(h.vid, "data")
+                    pub = links.get(h.vid, "telemetry")
+                    if pub is None:
+                        continue
+                    reset_link(pub.link)
+                    set_link(pub.link, **st)
+                    if h.alive and faults.table.any("kill", h.vid):
+                        h.alive = False
+                        alive[h.index] = False
+                        tokens[h.index].undeclare()
+                        print(f"arena vehicle: {h.vid} killed by fault", file=log, flush=True)
+                if not alive.any():
+                    break
+            if duration and t >= duration:
+                break
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        for i, tok in enumerate(tokens):
+            if alive[i]:
+                try:
+                    tok.undeclare()
+                except Exception:
+                    pass
+        faults.close()
+        session.close()
+        n = max(steps, 1)
+        print(
+            f"arena vehicle: stopped after {steps} steps, {late} late ({100.0 * late / n:.2f} %),"
+            f" {resyncs} resyncs",
+            file=log,
+            flush=True,
+        )
+    return 0
+
+
+def main(argv=None) -> int:  # pragma: no cover - `python -m vehicle.process` for debugging
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--id", default="v01")
+    ap.add_argument("--count", type=int, default=1)
+    ap.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    ap.add_argument("--arena", default="fma")
+    a = ap.parse_args(argv)
+    return run(hosted_ids(a.id, a.count), [a.connect], a.arena)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    sys.exit(main())
