@@ -1,12 +1,19 @@
-"""`arena campaign run FILE --out DIR [--backend sim] [--seed N] [--ideal-too] [--quiet]`
+"""`arena campaign run FILE --out DIR [--backend sim|zenoh] [--connect EP] [--seed N] [--ideal-too]
+[--quiet]`
 
 Writes DIR/trials.csv, DIR/summary.json, DIR/comparison.md and DIR/fig5.png (each atomically),
 prints the comparison table on stdout and a progress bar on stderr (on a terminal, unless
 --quiet). A bad file or argument exits 2 with one line naming it.
+
+``--backend sim`` (default) flies the campaign as one lockstep-simulator batch; ``--backend zenoh``
+flies the same file on live vehicle processes over Zenoh in real time (arena.campaign.live): a
+private router on a free loopback port, or the router at ``--connect EP``. The live run writes the
+same files with the same columns; it fails with exit status 1 and one line if the fleet cannot fly.
 """
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from pathlib import Path
@@ -29,7 +36,8 @@ def register(sub) -> None:
     r = csub.add_parser(
         "run",
         help="run a campaign file and write its results",
-        description="Run every trial of every case of FILE as one simulator batch and write "
+        description="Run every trial of every case of FILE as one simulator batch (or, with "
+        "--backend zenoh, on live vehicle processes over Zenoh) and write "
         + ", ".join(f"DIR/{o}" for o in OUTPUTS)
         + ".",
     )
@@ -38,7 +46,17 @@ def register(sub) -> None:
     )
     r.add_argument("--out", required=True, metavar="DIR", help="output directory (created)")
     r.add_argument(
-        "--backend", choices=("sim",), default="sim", help="where to fly: the lockstep simulator"
+        "--backend",
+        default="sim",
+        metavar="{sim,zenoh}",
+        help="where to fly: sim = the lockstep simulator (default), zenoh = live vehicle "
+        "processes over Zenoh, in real time",
+    )
+    r.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="with --backend zenoh: use the router at ENDPOINT (e.g. tcp/127.0.0.1:7447) instead "
+        "of spawning a private one; the campaign flies its own vehicles in its own arena name",
     )
     r.add_argument("--seed", type=int, metavar="N", help="override the file's seed")
     r.add_argument(
@@ -87,11 +105,33 @@ def _out_dir(path: str) -> Path:
     return out
 
 
+BACKENDS = ("sim", "zenoh")
+_ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|ws|unixsock-stream)/\S+$")
+
+
+def _connect(args) -> list[str] | None:
+    """--backend / --connect, checked before anything runs (one-line UsageError)."""
+    if args.backend not in BACKENDS:
+        raise UsageError(f"--backend {args.backend!r}: must be one of {', '.join(BACKENDS)}")
+    if args.connect is None:
+        return None
+    if args.backend != "zenoh":
+        raise UsageError("--connect needs --backend zenoh")
+    eps = [e.strip() for e in args.connect.split(",")]
+    for e in eps:
+        if not _ENDPOINT.match(e):
+            raise UsageError(f"--connect {e!r}: not a Zenoh endpoint (e.g. tcp/127.0.0.1:7447)")
+    return eps
+
+
 def run_command(args) -> int:
     from arena.campaign import compare, fig5, metrics, runner, spec
 
     t_start = time.perf_counter()
+    connect = _connect(args)
     c = spec.load(args.file)
+    if args.backend == "zenoh":
+        return _run_live(args, c, connect, t_start)
     if args.seed is not None:
         if not 0 <= args.seed <= 2**63 - 1:
             raise UsageError(f"--seed {args.seed}: must be in [0, 2**63 - 1]")
@@ -129,6 +169,57 @@ def run_command(args) -> int:
             f"{c.name}: {len(result.trials)} trials; simulation {result.sim_seconds:.2f} s, "
             f"metrics {t_fig - t_metrics:.2f} s, figure {t_end - t_fig:.2f} s, "
             f"total {t_end - t_start:.2f} s -> {out}/{{{','.join(OUTPUTS)}}}",
+            file=sys.stderr,
+        )
+    return 0
+
+
+def _run_live(args, c, connect, t_start: float) -> int:
+    from arena.campaign import compare, fig5, live, metrics
+
+    if args.seed is not None:
+        if not 0 <= args.seed <= 2**63 - 1:
+            raise UsageError(f"--seed {args.seed}: must be in [0, 2**63 - 1]")
+        c = msgspec.structs.replace(c, seed=args.seed)
+    out = _out_dir(args.out)
+    ideal_too = bool(args.ideal_too or c.ideal_too)
+    if ideal_too and not c.ideal_too:
+        c = msgspec.structs.replace(c, ideal_too=True)
+    live.check_campaign(c)  # refuse what cannot fly live before starting anything
+
+    bar = None
+    if not args.quiet and sys.stderr.isatty():
+        n = sum(c.trials_of(k) for k in c.case) * (2 if ideal_too else 1)
+        bar = ProgressBar(f"{c.name} (live): {n} trials", c.duration)
+    try:
+        result = live.run(c, ideal_too, connect, bar)
+    except live.LiveError as exc:
+        print(f"arena campaign: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 1
+    finally:
+        if bar is not None:
+            bar.close()
+
+    t_metrics = time.perf_counter()
+    rows = result.rows
+    summary = metrics.summarize(result, rows, source=str(args.file))
+    summary["backend"] = "zenoh"
+    summary["live"] = result.info
+    table = compare.markdown(summary)
+    metrics.write_trials_csv(out / "trials.csv", rows)
+    metrics.write_summary_json(out / "summary.json", summary)
+    with atomic_write(out / "comparison.md") as f:
+        f.write(table)
+    t_fig = time.perf_counter()
+    fig5.write(out / "fig5.png", result, rows)
+    t_end = time.perf_counter()
+    if not args.quiet:
+        print(table, end="")
+        print(
+            f"{c.name}: {len(result.trials)} trials live over Zenoh; flying "
+            f"{result.sim_seconds:.1f} s, metrics {t_fig - t_metrics:.2f} s, figure "
+            f"{t_end - t_fig:.2f} s, total {t_end - t_start:.1f} s -> "
+            f"{out}/{{{','.join(OUTPUTS)}}}",
             file=sys.stderr,
         )
     return 0

@@ -338,3 +338,148 @@ def write_summary_json(path, summary: dict[str, Any]) -> None:
     text = json.dumps(_nan_to_none(summary), indent=2, allow_nan=False) + "\n"
     with atomic_write(path) as f:
         f.write(text)
+
+
+# ------------------------------------------------------------------ rows from recorded arrays
+# The live backend (arena.campaign.live) has no simulator batch: it records the true state
+# (200 Hz truth messages), the supervisor's transitions (telemetry) and its own fault timing, all
+# mapped to the trial's clock (0 = the moment the simulator's trial would start). The function
+# below computes the same columns from those plain arrays, with the definitions of trial_row and
+# of the simulator's in-kernel metrics (arena.sim._metrics), which it replays from the recording.
+
+_X = sim.REC_FIELDS.index("x")
+_Y = sim.REC_FIELDS.index("y")
+
+
+def _rec_speed(rec: np.ndarray, j: int) -> float:
+    return float(np.sqrt(np.sum(rec[j, _VX : _VX + 3].astype(float) ** 2)))
+
+
+def _rec_interp_speed(rec: np.ndarray, t: float) -> float:
+    v = [_interp(rec, _VX + k, t) for k in range(3)]
+    return float(math.sqrt(sum(x * x for x in v)))
+
+
+def record_row(
+    t: Trial,
+    rec: np.ndarray,
+    tr: list[tuple[float, int, int, int]],
+    final_phase: int,
+    t_onset: float,
+    t_stop: float,
+    *,
+    dt: float = 1.25e-3,
+    landing_time: float = math.nan,
+) -> dict[str, Any]:
+    """The metrics of one trial (a trials.csv row, unformatted) from plain recorded arrays.
+
+    ``rec`` rows follow :data:`arena.sim.REC_FIELDS` (only t, x, y, z, vx, vy, vz are used) on
+    the trial clock, positions relative to the trial's own line (y = 0 on its line), oldest
+    first, at the truth rate; ``tr`` is the transitions log (t, src, dst, reason) on the same
+    clock; ``final_phase`` the last phase seen; ``t_onset`` when the fault took effect (NaN: it
+    never did); ``t_stop`` when the run stopped (duration, or 1 s of rest after the landing, as
+    the simulator's ``t_after``). Differences from :func:`trial_row`, forced by a recording:
+
+    * the first floor contact is found between the last recorded sample above the floor and the
+      first at z <= 0 after onset, extrapolating the last interval's height and acceleration
+      (the plant's exact touchdown time and speed are not published);
+    * speed_after_hover, onset speed and position are interpolated at the logged times.
+    """
+    from arena.campaign.spec import ARENA_HALF
+
+    ok = ~np.isnan(rec[:, 0])
+    rec = rec[ok]
+    rec = rec[rec[:, 0] <= t_stop + 1e-9]
+    ts = rec[:, 0].astype(float)
+    row: dict[str, Any] = dict.fromkeys(NAMES, math.nan)
+    out_of = (np.abs(rec[:, _X]) > ARENA_HALF) | (np.abs(rec[:, _Y]) > ARENA_HALF)
+    row.update(
+        case=t.case, variant=t.variant, seed=t.seed, trial=t.trial,
+        initial_speed=t.initial_speed, gate_reason="", left_arena=int(bool(out_of.any())),
+        gyro_bias_p=t.gyro_bias[0], gyro_bias_q=t.gyro_bias[1], gyro_bias_r=t.gyro_bias[2],
+        gamma_1=t.gamma[0], gamma_2=t.gamma[1], gamma_3=t.gamma[2], gamma_4=t.gamma[3],
+    )  # fmt: skip
+    names = ("offboard", "emergency_hover", "crash_landing", "idle", "motors_off")
+    for name in names:
+        row[f"time_{name}"] = 0.0
+    t_on = float(t_onset)
+    if math.isnan(t_on) or not len(ts):
+        row["outcome"] = "no_fault"
+        return row
+    # time per phase from onset to the end of the run (the simulator's phase_time)
+    edges = [t_on] + [x[0] for x in tr if t_on < x[0] < t_stop] + [t_stop]
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        if b > a:
+            ph = _phase_at(tr, a, final_phase)
+            row[f"time_{names[ph]}"] += b - a
+    onset_pos = [_interp(rec, _X + k, t_on) for k in range(3)]
+    onset_speed = _rec_interp_speed(rec, t_on)
+    after = ts >= t_on
+    drift = np.hypot(rec[after, _X] - onset_pos[0], rec[after, _Y] - onset_pos[1])
+    row.update(
+        t_onset=t_on,
+        onset_speed=onset_speed,
+        max_drift=float(drift.max()) if len(drift) else 0.0,
+    )
+
+    hit = np.flatnonzero(after & (rec[:, _Z] <= 0.0))
+    t_imp = v_imp = math.nan
+    if len(hit):
+        j = int(hit[0])
+        t_imp = float(ts[j])
+        v_imp = _rec_speed(rec, max(j - 1, 0))
+        p = j - 1
+        vz = float(rec[p, _VX + 2]) if p >= 1 else 0.0
+        if p >= 1 and vz < 0.0 and ts[p] > ts[p - 1] and ts[p] >= t_on:
+            # between two samples: touch down where the last one was heading, at the speed it
+            # was accelerating to (linear in the last recorded interval)
+            dt_t = min(max(float(rec[p, _Z]), 0.0) / -vz, float(ts[j] - ts[p]))
+            v0 = rec[p, _VX : _VX + 3].astype(float)
+            acc = (v0 - rec[p - 1, _VX : _VX + 3].astype(float)) / float(ts[p] - ts[p - 1])
+            t_imp = float(ts[p]) + dt_t
+            v_imp = float(np.sqrt(np.sum((v0 + acc * dt_t) ** 2)))
+
+    entry = _first(tr, t_on, lambda x: x[1] == OFFBOARD)
+    gate_failed = entry is not None and entry[2] == MOTORS_OFF
+    if entry is not None:
+        row["gate_reason"] = "passed" if entry[2] == EMERGENCY_HOVER else REASONS[entry[3]]
+    hover_end = _first(tr, t_on, lambda x: x[1] == EMERGENCY_HOVER and x[3] == R_HOVER_ELAPSED)
+    handback = _first(tr, t_on, lambda x: x[2] == OFFBOARD and x[3] == R_CAUSE_CLEARED)
+    to_landing = _first(tr, t_on, lambda x: x[1] == EMERGENCY_HOVER and x[2] == CRASH_LANDING)
+    if to_landing is not None and (math.isnan(t_imp) or to_landing[0] < t_imp):
+        row["speed_after_hover"] = _rec_interp_speed(rec, to_landing[0])
+
+    if not math.isnan(t_imp):
+        row["impact_speed"] = v_imp
+        row["time_to_floor"] = t_imp - t_on
+        if onset_speed >= 0.1:
+            row["ke_reduction"] = 1.0 - v_imp**2 / onset_speed**2
+    if hover_end is not None and (math.isnan(t_imp) or hover_end[0] < t_imp):
+        t_he = hover_end[0]
+        row["climb_in_hover"] = _interp(rec, _Z, t_he) - onset_pos[2]
+        if t.initial_speed > 0.0:
+            row["final_vx_sign"] = float(np.sign(_interp(rec, _VX, t_he)))
+
+    if handback is not None and (math.isnan(t_imp) or handback[0] < t_imp):
+        outcome = "recovered"
+    elif gate_failed:
+        outcome = "ballistic"
+    elif not math.isnan(t_imp):
+        phase = _phase_at(tr, t_imp - 0.5 * dt, final_phase)
+        outcome = {
+            EMERGENCY_HOVER: "floor_in_hover",
+            CRASH_LANDING: "landed",
+            IDLE: "landed",
+            MOTORS_OFF: "ballistic",
+            OFFBOARD: "landed_by_ground",
+        }[phase]
+        if phase == CRASH_LANDING:
+            end = _first(tr, t_imp - 0.5 * dt, lambda x: x[3] == R_LANDING_ELAPSED)
+            if end is None and hover_end is not None and not math.isnan(landing_time):
+                end = (hover_end[0] + landing_time,)
+            if end is not None and end[0] - t_imp > LANDING_TOLERANCE:
+                outcome = "floor_in_landing"
+    else:
+        outcome = "airborne"
+    row["outcome"] = outcome
+    return row

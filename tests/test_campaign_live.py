@@ -1,0 +1,226 @@
+"""`arena campaign run FILE --backend zenoh`: the same campaign file on the live fleet.
+
+One end-to-end run with real processes on loopback (router, mocap service, one vehicle process
+hosting 6 vehicles, the ground station in the campaign process), ~25 s (more if the host is so
+loaded that a trial must be flown again), and one interrupted run; the rest is fast.
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from arena import cli
+from arena.campaign import live, metrics, runner, spec
+from vehicle.firmware import transitions
+
+ARENA = [sys.executable, "-c", "import sys; from arena.cli import main; sys.exit(main())"]
+
+TINY = """
+name = "live_tiny"
+seed = 5
+trials = 3
+duration = 5.0
+lead_time = 0.5
+height = 1.5
+
+[vehicle]
+mocap_pos_noise = 0.0001
+mocap_att_noise_deg = 0.1
+
+[[case]]
+name = "hover"
+initial_speed = 0.0
+fault = { kind = "mocap_outage", trigger = "x_crosses", at = 0.0 }
+
+[[case]]
+name = "1 m/s"
+initial_speed = 1.0
+fault = { kind = "mocap_outage", trigger = "x_crosses", at = 0.0 }
+"""
+
+
+# ------------------------------------------------------------------ the recorded-array metrics
+
+
+@pytest.mark.parametrize("name", ["live_smoke", "examples"])
+def test_record_row_reproduces_trial_row_from_a_simulator_recording(name):
+    """metrics.record_row on the simulator's own 100 Hz recording gives trial_row's numbers
+    (to the recording's resolution): the live backend computes the same metrics."""
+    c = spec.load(f"campaigns/{name}.toml")
+    r = runner.run(c)
+    for t in r.trials:
+        i = t.index
+        a = metrics.trial_row(r, t)
+        rec = r.rec[i][~np.isnan(r.rec[i][:, 0])].astype(float)
+        fw = r.batch.fw[i]
+        b = metrics.record_row(
+            t, rec, transitions(fw), int(fw["phase"]), float(r.batch.sim["t_onset"][i]),
+            float(rec[-1, 0]) + 0.01, landing_time=float(fw["landing_time"]),
+        )  # fmt: skip
+        assert tuple(b) == metrics.NAMES
+        for k in metrics.NAMES:
+            if k in metrics.TEXT_COLUMNS or k in metrics.ID_COLUMNS:
+                assert a[k] == b[k], (t.case, k)
+            elif k == "ke_reduction":
+                assert a[k] == pytest.approx(b[k], abs=0.1, nan_ok=True), (t.case, k)
+            else:
+                assert a[k] == pytest.approx(b[k], abs=0.02, nan_ok=True), (t.case, k)
+
+
+def test_clock_envelope_follows_a_resync():
+    """The clock offset is a sliding minimum: a vehicle that re-anchored its schedule (its clock
+    jumped back by 0.3 s against ours) is mapped right on both sides of the jump."""
+    t = np.arange(0.0, 4.0, 0.005)
+    recv = t + 100.0 + 0.001 + 0.002 * np.random.default_rng(1).random(len(t))
+    recv[t >= 2.0] += 0.3
+    env = live.envelope(recv, t)
+    assert live.local_offset(recv, env, 100.5) == pytest.approx(100.001, abs=5e-4)
+    assert live.local_offset(recv, env, 103.8) == pytest.approx(100.301, abs=5e-4)
+
+
+# --------------------------------------------------------------------------- bad arguments
+
+
+def _one_line_exit_2(capsys, argv):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "error" in err, err
+    return err
+
+
+def test_bad_backend_and_connect_exit_2_with_one_line(tmp_path, capsys):
+    f = "campaigns/live_smoke.toml"
+    out = str(tmp_path / "o")
+    assert "--backend 'meteor'" in _one_line_exit_2(
+        capsys, ["campaign", "run", f, "--out", out, "--backend", "meteor"]
+    )
+    assert "not a Zenoh endpoint" in _one_line_exit_2(
+        capsys, ["campaign", "run", f, "--out", out, "--backend", "zenoh", "--connect", "nope"]
+    )
+    assert "--connect needs --backend zenoh" in _one_line_exit_2(
+        capsys, ["campaign", "run", f, "--out", out, "--connect", "tcp/127.0.0.1:1"]
+    )
+    # a live vehicle's onboard estimate cannot be corrupted: refused before anything starts
+    assert "corrupt_theta_deg" in _one_line_exit_2(
+        capsys, ["campaign", "run", "campaigns/examples.toml", "--out", out, "--backend", "zenoh"]
+    )
+
+
+def test_connect_to_no_router_exits_2_with_one_line(tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    p = subprocess.run(
+        [*ARENA, "campaign", "run", "campaigns/live_smoke.toml", "--out", str(tmp_path / "o"),
+         "--backend", "zenoh", "--connect", f"tcp/127.0.0.1:{port}", "--quiet"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert p.returncode == 2, p.stderr
+    lines = [x for x in p.stderr.splitlines() if x.strip() and "live process logs" not in x]
+    assert len(lines) == 1 and "no router answers" in lines[0], p.stderr
+
+
+# ------------------------------------------------------------------------------ end to end
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.killpg(pid, 0)  # each child led its own process group
+    except ProcessLookupError:
+        return True
+    return False
+
+
+def test_live_campaign_end_to_end_agrees_with_the_simulator(tmp_path, capsys, monkeypatch):
+    f = tmp_path / "tiny.toml"
+    f.write_text(TINY)
+    pids: list[int] = []
+    monkeypatch.setattr(
+        live, "run", functools.partial(live.run, on_processes=lambda p: pids.extend(p))
+    )
+    assert cli.main(["campaign", "run", str(f), "--out", str(tmp_path / "sim"), "--quiet"]) == 0
+    rc = cli.main(
+        ["campaign", "run", str(f), "--out", str(tmp_path / "live"), "--backend", "zenoh",
+         "--quiet"]
+    )  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    # every process it started is gone (router, mocap, vehicles)
+    assert len(set(pids)) >= 3
+    assert all(_gone(p) for p in set(pids)), pids
+
+    def rows(d):
+        with open(tmp_path / d / "trials.csv", newline="") as fh:
+            return list(csv.DictReader(fh))
+
+    sim_rows, live_rows = rows("sim"), rows("live")
+    assert tuple(live_rows[0]) == tuple(sim_rows[0]) == metrics.NAMES
+    assert [(r["case"], r["trial"], r["seed"]) for r in live_rows] == [
+        (r["case"], r["trial"], r["seed"]) for r in sim_rows
+    ]
+    assert {r["outcome"] for r in live_rows} == {"landed"}
+    for r in live_rows:
+        assert r["gate_reason"] == "passed"
+        assert 1.9 < float(r["time_emergency_hover"]) < 2.1
+
+    def no_nan(token):
+        raise AssertionError(f"summary.json holds {token}")
+
+    s_sim = json.loads((tmp_path / "sim" / "summary.json").read_text())
+    s_live = json.loads((tmp_path / "live" / "summary.json").read_text(), parse_constant=no_nan)
+    assert s_live["backend"] == "zenoh" and s_sim["backend"] == "sim"
+    assert set(s_sim) <= set(s_live)
+    for a, b in zip(s_sim["cases"], s_live["cases"], strict=True):
+        assert set(a) == set(b) and set(a["mean"]) == set(b["mean"])
+    for name in ("comparison.md", "fig5.png"):
+        assert (tmp_path / "live" / name).stat().st_size > 0
+    report = live.agreement(s_sim, s_live)
+    bad = [r for r in report if not r["ok"]]
+    assert not bad, live.agreement_table(report) + json.dumps(s_live["live"])
+    assert not math.isnan(s_live["cases"][1]["mean"]["speed_after_hover"])
+
+
+def _children(pid: int) -> set[int]:
+    out = set()
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            if ppid == pid:
+                out.add(int(d))
+    return out
+
+
+def test_ctrl_c_stops_every_process(tmp_path):
+    import signal
+    import time
+
+    p = subprocess.Popen(
+        [*ARENA, "campaign", "run", "campaigns/live_smoke.toml", "--out", str(tmp_path / "o"),
+         "--backend", "zenoh", "--quiet"],
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    kids: set[int] = set()
+    end = time.monotonic() + 30.0
+    while len(kids) < 3 and time.monotonic() < end:  # router, mocap, vehicles
+        kids |= _children(p.pid)
+        time.sleep(0.2)
+    assert len(kids) >= 3, kids
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 130, err
+    assert all(_gone(k) for k in kids), kids
+    assert not (tmp_path / "o" / "trials.csv").exists()
