@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vehicle import rotation
+
 PHASES = ("offboard", "emergency_hover", "crash_landing", "idle", "motors_off")
 
 PHASE_COLORS: dict[str, tuple[int, int, int]] = {
@@ -71,27 +73,15 @@ _COLOR_TABLE = np.array([*PHASE_COLORS.values(), UNKNOWN_COLOR], dtype=np.uint8)
 def quat_to_roll_pitch_yaw(
     qw: float, qx: float, qy: float, qz: float
 ) -> tuple[float, float, float]:
-    """(phi, theta, psi) of R = R3(psi) R2(theta) R1(phi), eqs (8)-(10) (as vehicle.rotation)."""
+    """(phi, theta, psi) of R = R3(psi) R2(theta) R1(phi), eqs (8)-(10), via vehicle.rotation."""
     n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz) or 1.0
-    qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
-    s = min(1.0, max(-1.0, 2.0 * (qw * qy - qx * qz)))
-    theta = math.asin(s)
-    phi = math.atan2(2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy))
-    psi = math.atan2(2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qy * qy + qz * qz))
+    psi, theta, phi = rotation.quat_to_euler(qw / n, qx / n, qy / n, qz / n)
     return phi, theta, psi
 
 
 def euler_to_quat(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
-    """Unit quaternion (w, x, y, z) of R3(psi) R2(theta) R1(phi)."""
-    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
-    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
-    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
-    return (
-        cy * cp * cr + sy * sp * sr,
-        cy * cp * sr - sy * sp * cr,
-        cy * sp * cr + sy * cp * sr,
-        sy * cp * cr - cy * sp * sr,
-    )
+    """Unit quaternion (w, x, y, z) of R3(psi) R2(theta) R1(phi), via vehicle.rotation."""
+    return rotation.euler_to_quat(psi, theta, phi)
 
 
 class Trail:
