@@ -25,6 +25,7 @@ from vehicle.jit import jit
 from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, IDLE, MOTORS_OFF, OFFBOARD
 from vehicle.records import Field, RecordSpec
 from vehicle.rng import seed_state
+from vehicle.rotation import euler_to_quat, quat_to_euler
 
 # fault kinds and triggers
 NO_FAULT, MOCAP_OUTAGE, OCCLUSION, COMMAND_LOSS, DATA_LOSS = 0, 1, 2, 3, 4
@@ -143,7 +144,7 @@ def prepare(b: Batch) -> None:
         b.ps["pos"][i] = p0
         b.ps["vel"][i] = v
         theta, phi, c, inflow = _trim(b.pp[i], v)
-        qw, qx, qy, qz = _euler_quat(0.0, theta, phi)
+        qw, qx, qy, qz = euler_to_quat(0.0, theta, phi)
         b.ps["quat"][i] = (qw, qx, qy, qz)
         c_cmd = c / inflow  # what must be commanded for the rotors to produce c
         b.ps["f"][i] = (
@@ -207,12 +208,6 @@ def _trim(pp, v: np.ndarray) -> tuple[float, float, float, float]:
         phi = math.atan2(-need[1], need[2])
         inflow = min(1.5, max(0.5, 1.0 - float(pp["inflow_gain"]) * wb))
     return theta, phi, c, inflow
-
-
-def _euler_quat(psi: float, theta: float, phi: float):
-    from vehicle.rotation import euler_to_quat
-
-    return euler_to_quat(psi, theta, phi)
 
 
 def recording(b: Batch, t_end: float, rec_every: int) -> np.ndarray:
@@ -425,8 +420,6 @@ def _record(r, ps, fw, t: float) -> None:
     r[11] = c * fw.v_hat[0] - s * fw.v_hat[1]
     r[12] = s * fw.v_hat[0] + c * fw.v_hat[1]
     r[13] = fw.v_hat[2]
-    qw, qx, qy, qz = ps.quat[0], ps.quat[1], ps.quat[2], ps.quat[3]
-    r[14] = math.asin(min(1.0, max(-1.0, 2.0 * (qw * qy - qx * qz))))
-    r[15] = math.atan2(2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy))
+    _, r[14], r[15] = quat_to_euler(ps.quat[0], ps.quat[1], ps.quat[2], ps.quat[3])
     r[16] = fw.theta_hat
     r[17] = fw.phi_hat

@@ -133,12 +133,7 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
     if s.on_floor:
         # resting on the floor: it leaves only when thrust beats gravity
         if acc_z <= 0.0:
-            s.vel[0] = 0.0
-            s.vel[1] = 0.0
-            s.vel[2] = 0.0
-            s.omega[0] = 0.0
-            s.omega[1] = 0.0
-            s.omega[2] = 0.0
+            _rest(s)
             _sample_gyro(s, p, dt)
             return
         s.on_floor = False
@@ -181,13 +176,16 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
             s.impact_speed = math.sqrt(s.vel[0] ** 2 + s.vel[1] ** 2 + s.vel[2] ** 2)
         s.pos[2] = 0.0
         s.on_floor = True
-        s.vel[0] = 0.0
-        s.vel[1] = 0.0
-        s.vel[2] = 0.0
-        s.omega[0] = 0.0
-        s.omega[1] = 0.0
-        s.omega[2] = 0.0
+        _rest(s)
     _sample_gyro(s, p, dt)
+
+
+@jit
+def _rest(s) -> None:
+    """On the floor: no motion (the padded floor absorbs the impact, no bounce)."""
+    for i in range(3):
+        s.vel[i] = 0.0
+        s.omega[i] = 0.0
 
 
 @jit
