@@ -470,7 +470,12 @@ def register(sub) -> None:
     p.add_argument("--port", type=int, default=7447)
     p.add_argument("--mission", choices=("hover", "circle", "line"), default="circle")
     p.add_argument("--speed", type=float, default=1.0)
-    p.add_argument("--per-process", type=int, default=1, help="vehicles hosted per process")
+    p.add_argument(
+        "--per-process",
+        type=int,
+        default=0,
+        help="vehicles hosted per process (0: auto, one each up to 8, then 4 processes)",
+    )
     p.add_argument("--no-dashboard", action="store_true")
     p.add_argument("--dashboard-port", type=int, default=8080, help="dashboard HTTP port")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S s (0: until Ctrl-C)")

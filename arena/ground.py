@@ -29,7 +29,7 @@ from arena import missions
 from arena import offboard as ob
 from channels import messages as msg
 from vehicle.jit import jit
-from vehicle.process import spawn_position
+from vehicle.process import RT_PRIORITY, realtime, spawn_position
 
 WAIT, TAKEOFF, MISSION, LANDING, LANDED, GROUNDED = range(6)
 STAGES = ("wait", "takeoff", "mission", "landing", "landed", "grounded")
@@ -333,8 +333,12 @@ def run(
     due = np.zeros(4096, dtype=np.bool_)
     warm_up(g, frames, upd, due)
 
+    realtime(RT_PRIORITY // 2)  # Zenoh's threads inherit it: commands leave without queueing
     session = live.open_session(connect=connect, listen=listen)
-    poses = session.declare_subscriber(live.pose_key(arena, "*"), zenoh.handlers.FifoChannel(16384))
+    # the mocap service's batches (one per frame, every visible vehicle), not the per-vehicle keys:
+    # one decode per frame instead of one per vehicle, and no subscriber on the per-vehicle keys,
+    # so the mocap service does not publish them for us
+    poses = session.declare_subscriber(live.pose_batch_key(arena), zenoh.handlers.FifoChannel(4096))
     tels = session.declare_subscriber(
         live.telemetry_key(arena, "*"), zenoh.handlers.FifoChannel(16384)
     )
@@ -370,6 +374,7 @@ def run(
     # longer than the vehicles' command timeout. Freeze them so the GC never walks them again.
     gc.collect()
     gc.freeze()
+    realtime(RT_PRIORITY // 2)  # below the vehicles' 800 Hz loops
     T0 = time.monotonic()
     period = 0.002
     k = 0
@@ -416,20 +421,26 @@ def run(
                     g.telemetry(tel, t)
             # frames in -> state updates out (10 Hz each)
             n = 0
-            while n < len(frames) and (s := poses.try_recv()) is not None:
-                tr = g.tracks.get(vehicle_of(str(s.key_expr), "mocap"))
-                if tr is None or not tr.present:
-                    continue
+            tracks = g.tracks
+            while n < len(frames) - 256 and (s := poses.try_recv()) is not None:
                 try:
-                    p = msg.decode(s.payload.to_bytes(), msg.MocapPose)
+                    pb = msg.decode(s.payload.to_bytes(), msg.MocapBatch)
                 except msg.RejectedMessage:
                     rejected += 1
                     continue
-                f = frames[n]
-                f[0] = tr.index
-                f[1] = p.t
-                f[2:9] = (p.x, p.y, p.z, p.qw, p.qx, p.qy, p.qz)
-                n += 1
+                t_cap = pb.t
+                rows = pb.rows
+                for j, vid in enumerate(pb.ids):
+                    tr = tracks.get(vid)
+                    if tr is None or not tr.present:
+                        continue
+                    f = frames[n]
+                    f[0] = tr.index
+                    f[1] = t_cap
+                    f[2:9] = rows[j]
+                    n += 1
+                    if n >= len(frames):
+                        break
             if n:
                 ingest(g.os, g.op, frames, n, t, upd, due)
                 for j in np.flatnonzero(due[:n]):
@@ -456,7 +467,8 @@ def run(
                         now,
                     )
                     n_upd += 1
-            g.update_stages(t)
+            if k % 4 == 1:  # the stage machine: 125 Hz is plenty (its timeouts are >= 0.5 s)
+                g.update_stages(t)
             for tr, c in g.step_commands(t):
                 if tr.cmd_pub is None:
                     continue
@@ -475,8 +487,8 @@ def run(
                     now,
                 )
                 n_cmd += 1
-            for tr in g.by_index:
-                if tr.cmd_pub is not None:
+            for tr in g.by_index:  # delayed (degraded-link) messages that are due
+                if tr.cmd_pub is not None and (tr.cmd_pub._heap or tr.upd_pub._heap):
                     tr.cmd_pub.pump(now)
                     tr.upd_pub.pump(now)
             if duration and t - 1.0 >= duration:

@@ -96,6 +96,25 @@ def wait_port(host: str, port: int, timeout: float = 10.0) -> bool:
     return False
 
 
+ONE_EACH_UP_TO = 8
+MAX_VEHICLE_PROCESSES = 4
+"""Auto packing (bench/bench_fleet.py on this 2-core VM): each 800 Hz process costs ~3.5 % of a
+core just to wake 800 times a second (a bare Python sleep loop), ~7.5 % with one vehicle, so one
+process per vehicle keeps its schedule and p99 command latency < 5 ms up to 12 vehicles and
+saturates the machine at 24, while 2-3 processes step 64 vehicles at ~2/3 of the machine
+(p99 3.6 ms) and 7-8 processes at 50-64 vehicles sit at the 5 ms edge."""
+
+
+def auto_per_process(
+    vehicles: int, one_each_up_to: int = ONE_EACH_UP_TO, max_processes: int = MAX_VEHICLE_PROCESSES
+) -> int:
+    """Vehicles per process for ``per_process <= 0``: one each up to ``one_each_up_to`` vehicles
+    (a killed process takes one vehicle down), beyond that spread evenly over ``max_processes``."""
+    if vehicles <= one_each_up_to:
+        return 1
+    return -(-vehicles // max_processes)
+
+
 def plan(
     vehicles: int,
     port: int,
@@ -106,7 +125,7 @@ def plan(
     dashboard: bool = True,
     dashboard_port: int = 8080,
 ) -> list[Child]:
-    """The children of `arena up`, in start order."""
+    """The children of `arena up`, in start order; ``per_process <= 0``: auto_per_process."""
     ep = f"tcp/127.0.0.1:{port}"
     common = ["--connect", ep, "--arena", arena]
     kids = [
@@ -116,7 +135,7 @@ def plan(
             "offboard", arena_argv("offboard", "--mission", mission, "--speed", str(speed), *common)
         ),
     ]
-    per = max(1, per_process)
+    per = per_process if per_process > 0 else auto_per_process(vehicles)
     n = 0
     while n < vehicles:
         k = min(per, vehicles - n)
@@ -146,7 +165,7 @@ def up(
     arena: str = "fma",
     mission: str = "circle",
     speed: float = 1.0,
-    per_process: int = 1,
+    per_process: int = 0,
     dashboard: bool = True,
     duration: float = 0.0,
     log=sys.stderr,

@@ -3,7 +3,7 @@
 Flies N vehicles, then cuts one vehicle's command link through the fault API R times (clearing it
 after each takeover). Onboard latency = time of the emergency transition minus the time the last
 command was accepted, both on the vehicle's clock (Telemetry.t - cmd_age). Wall latency = fault
-published -> emergency seen in telemetry (adds the fault's propagation and the 40 Hz telemetry).
+published -> emergency seen in telemetry (adds the fault's propagation and the 30 Hz telemetry).
 Also kills the mocap service (SIGKILL) once and times kill -> every vehicle in emergency.
 
     .venv/bin/python bench/bench_takeover.py --vehicles 3 --repeats 10
@@ -62,15 +62,21 @@ def main(argv=None) -> int:
             arena.wait(lambda v=vid: arena.tel[v].phase == "offboard", 10.0, "recovery")
             time.sleep(0.5)
         ob, wl = np.array(onboard) * 1e3, np.array(wall) * 1e3
+
+        def dist(x):
+            p = np.percentile(x, [50, 90, 99])
+            return (
+                f"mean {x.mean():.1f}, min {x.min():.1f}, p50 {p[0]:.1f}, p90 {p[1]:.1f},"
+                f" p99 {p[2]:.1f}, max {x.max():.1f} ms"
+            )
+
         print(
-            f"command-link cut, {len(ob)} takeovers: last command -> emergency (onboard clock)"
-            f" mean {ob.mean():.1f} ms, min {ob.min():.1f}, max {ob.max():.1f}"
-            f" (firmware cmd_timeout is 50 ms)"
+            f"command-link cut, {len(ob)} takeovers: last command -> emergency (onboard clock):"
+            f" {dist(ob)} (firmware cmd_timeout is 50 ms)"
         )
-        print(
-            f"fault published -> emergency seen in telemetry: p50 {np.percentile(wl, 50):.0f} ms,"
-            f" max {wl.max():.0f} ms"
-        )
+        print(f"fault published -> emergency seen in telemetry: {dist(wl)}")
+        worst = np.sort(ob)[-5:]
+        print("worst 5 onboard:", ", ".join(f"{x:.1f}" for x in worst), "ms")
         arena.pump()
         t_min = {v: arena.tel[v].t for v in ids}
         t_kill = time.monotonic()

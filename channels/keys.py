@@ -11,6 +11,8 @@ Layout (``<arena>`` defaults to ``fma``)::
     arena/<arena>/fault/<kind>/<target>   fault injection (target is a vehicle id or ``all``)
     arena/<arena>/faults                  queryable: the faults in force now
     arena/<arena>/alive/<role>/<id>       liveliness tokens
+    arena/<arena>/batch/<source>/truth    vehicle process -> mocap service, all hosted (TruthBatch)
+    arena/<arena>/batch/mocap/mocap       mocap service -> offboard, every visible (MocapBatch)
 
 Every chunk supplied by a caller is validated (letters, digits, ``_`` and ``-``, at most 64, the
 same rule as :data:`channels.messages.Id`), so a stray ``/``, ``*``, ``$`` or space can never
@@ -29,6 +31,12 @@ ROOT = "arena"
 
 LEAVES: frozenset[str] = frozenset({"cmd", "update", "telemetry", "truth", "events"})
 """The per-vehicle channels."""
+
+BATCH_LEAVES: frozenset[str] = frozenset({"truth", "mocap"})
+"""The batched channels: one message per tick for many vehicles (the per-vehicle keys stay)."""
+
+MOCAP_SOURCE = "mocap"
+"""The ``source`` chunk of the mocap service's batch key."""
 
 WILD = "*"
 """Zenoh's single-chunk wildcard; ``**`` (any depth) is never produced by these helpers."""
@@ -102,6 +110,17 @@ def events(arena: str | None, id: str) -> str:
 def mocap(arena: str | None, id: str) -> str:
     """``arena/<arena>/mocap/<id>``; ``id`` may be ``*``."""
     return f"{arena_root(arena)}/mocap/{check_id(id, 'vehicle id', wildcard=True)}"
+
+
+def batch(arena: str | None, source: str, leaf: str) -> str:
+    """``arena/<arena>/batch/<source>/<leaf>``: one message per tick carrying many vehicles.
+
+    ``source`` is the publisher (a vehicle process's first hosted id, or ``mocap``) and may be
+    ``*``; ``leaf`` is one of :data:`BATCH_LEAVES`.
+    """
+    if leaf not in BATCH_LEAVES:
+        raise ValueError(f"invalid batch leaf {leaf!r}: expected one of {sorted(BATCH_LEAVES)}")
+    return f"{arena_root(arena)}/batch/{check_id(source, 'batch source', wildcard=True)}/{leaf}"
 
 
 def fault(arena: str | None, kind: str, target: str = FAULT_ALL) -> str:

@@ -104,6 +104,36 @@ class Truth(msgspec.Struct, frozen=True, tag="truth"):
     schema: Schema = SCHEMA
 
 
+TruthRow = tuple[Position, Position, Position, float, float, float, float, Speed, Speed, Speed]
+"""(x, y, z, qw, qx, qy, qz, vx, vy, vz): the fields of one :class:`Truth`."""
+
+PoseRow = tuple[Position, Position, Position, float, float, float, float]
+"""(x, y, z, qw, qx, qy, qz): the fields of one :class:`MocapPose`."""
+
+
+class TruthBatch(msgspec.Struct, frozen=True, tag="truth-batch"):
+    """Simulation only: the true poses of every vehicle a process hosts, one message per 200 Hz
+    tick (one Zenoh put instead of K). ``rows[i]`` belongs to ``ids[i]``."""
+
+    seq: Seq  # per publishing process
+    t: float  # the process's own clock, s
+    ids: list[Id]
+    rows: list[TruthRow]
+    schema: Schema = SCHEMA
+
+
+class MocapBatch(msgspec.Struct, frozen=True, tag="pose-batch"):
+    """Motion capture, 200 Hz: one frame of every visible vehicle in one message (one put per
+    frame instead of one per vehicle). ``seqs[i]`` and ``rows[i]`` belong to ``ids[i]``, with the
+    meaning of :class:`MocapPose`'s ``seq`` and fields."""
+
+    t: float  # capture time on the mocap service's clock, s
+    ids: list[Id]
+    seqs: list[Seq]
+    rows: list[PoseRow]
+    schema: Schema = SCHEMA
+
+
 class Transition(msgspec.Struct, frozen=True):
     """One supervisor transition of Fig. 4: when, from which phase, to which, and why."""
 
@@ -145,16 +175,30 @@ class Telemetry(msgspec.Struct, frozen=True, tag="telemetry"):
     schema: Schema = SCHEMA
 
 
-Message = Command | StateUpdate | MocapPose | Truth | Telemetry
+Message = Command | StateUpdate | MocapPose | Truth | Telemetry | TruthBatch | MocapBatch
 
 
 def finite(msg: msgspec.Struct) -> bool:
     """True when every float field is finite: msgspec's range checks pass NaN through."""
+    if isinstance(msg, (TruthBatch, MocapBatch)):
+        return _batch_ok(msg)
     for name in msg.__struct_fields__:
         v = getattr(msg, name)
         if isinstance(v, float) and not math.isfinite(v) and name not in _MAY_BE_INF:
             return False
     return True
+
+
+def _batch_ok(msg) -> bool:
+    """A batch: as many rows (and seqs) as ids, and every number finite (a NaN or inf anywhere
+    makes the sum non-finite: one pass in C, no per-row Python)."""
+    n = len(msg.ids)
+    if len(msg.rows) != n or (isinstance(msg, MocapBatch) and len(msg.seqs) != n):
+        return False
+    try:
+        return math.isfinite(msg.t) and math.isfinite(sum(map(sum, msg.rows)))
+    except OverflowError:
+        return False
 
 
 _MAY_BE_INF = frozenset({"cmd_age", "update_age", "cmd_latency_ms"})

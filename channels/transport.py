@@ -198,15 +198,47 @@ def pose_key(arena: str, vid: str) -> str:
     return keys.mocap(arena, vid)
 
 
+def truth_batch_key(arena: str, source: str) -> str:
+    return keys.batch(arena, source, "truth")
+
+
+def pose_batch_key(arena: str) -> str:
+    return keys.batch(arena, keys.MOCAP_SOURCE, "mocap")
+
+
+def matching(publisher) -> bool:
+    """True when some subscriber matches this publisher (a ~1-2 us query: poll it at a few Hz,
+    not per message); True as well if the publisher cannot tell."""
+    try:
+        return bool(publisher.matching_status.matching)
+    except Exception:
+        return True
+
+
 def alive_key(arena: str, vid: str, role: str = "vehicle") -> str:
     return keys.alive(arena, role, vid)
 
 
 def command_publisher(session, key: str):
-    """Command channel: express, real-time priority, dropped (never queued) on congestion."""
+    """Command channel: real-time priority, dropped (never queued) on congestion.
+
+    Not ``express``: measured here, an express put costs the calling Python thread 80-170 us (the
+    write happens inline) against ~10 us for a queued one, and the one-way latency of the two is
+    the same over loopback (bench/zenoh_ping.py --command [--no-express]: p50 0.05-0.06 ms), since
+    Zenoh's tx task sends a batch as soon as it is woken. With 50 vehicles at 60 Hz the ground
+    station spends a whole core in express puts.
+    """
+    import zenoh
+
     from channels import session as zs
 
-    return zs.command_publisher(session, key)
+    return session.declare_publisher(
+        key,
+        encoding=zs.MSGPACK,
+        express=False,
+        priority=zenoh.Priority.REAL_TIME,
+        congestion_control=zenoh.CongestionControl.DROP,
+    )
 
 
 def data_publisher(session, key: str):
@@ -216,8 +248,11 @@ def data_publisher(session, key: str):
     return zs.data_publisher(session, key)
 
 
-def stream_publisher(session, key: str, express: bool = True):
-    """Latest-value streams (truth, poses, telemetry): dropped under congestion, never blocking."""
+def stream_publisher(session, key: str, express: bool = False):
+    """Latest-value streams (truth, poses, telemetry): dropped under congestion, never blocking.
+
+    Not express by default: an express put costs the caller ~8x more for no latency gain here
+    (see :func:`command_publisher`)."""
     import zenoh
 
     from channels import session as zs

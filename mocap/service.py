@@ -1,10 +1,14 @@
 """The motion-capture service (`arena mocap`): true poses in, measured poses out at 200 Hz.
 
 It subscribes to the truth of every vehicle (simulation only: in the real arena the cameras see the
-markers), runs :func:`mocap.model.measure` for each one on its own 200 Hz clock and publishes one
-:class:`channels.messages.MocapPose` per visible vehicle. Faults come from :mod:`arena.faults`:
-``occlude <id>`` hides one vehicle, ``mocap-outage`` hides all, ``mocap-crash`` silences the whole
-service (as when the commercial mocap software crashed in Orléans, Sec. VI).
+markers) as the vehicle processes' :class:`channels.messages.TruthBatch` messages (one per process
+and tick), runs :func:`mocap.model.measure` for all of them in one compiled call on its own 200 Hz
+clock and publishes one :class:`channels.messages.MocapBatch` per frame (one put for the fleet);
+the per-vehicle :class:`channels.messages.MocapPose` keys are published as well, but only for those
+some subscriber (the dashboard, a campaign recorder) is listening to. Faults come from
+:mod:`arena.faults`: ``occlude <id>`` hides one vehicle, ``mocap-outage`` hides all,
+``mocap-crash`` silences the whole service (as when the commercial mocap software crashed in
+Orléans, Sec. VI).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import numpy as np
 from channels import messages as msg
 from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure
 from vehicle.jit import jit
+from vehicle.process import RT_PRIORITY, realtime
 from vehicle.rng import seed_state
 
 TRUTH_TIMEOUT = 0.1  # s without truth: the vehicle is gone, no frames for it
@@ -71,7 +76,7 @@ class Fleet:
         return i
 
 
-def vehicle_of(key: str) -> str:
+def vehicle_of(key: str) -> str:  # kept for callers of the per-vehicle truth keys
     """arena/<arena>/vehicle/<id>/truth -> id"""
     parts = key.split("/")
     try:
@@ -95,9 +100,15 @@ def run(
 
     fleet = Fleet()
     measure_all(fleet.ms, fleet.mp, fleet.pos, fleet.quat, fleet.have, fleet.out, fleet.seen)
+    realtime(RT_PRIORITY // 2)  # as the vehicles (vehicle.process.realtime), Zenoh's threads too
     session = live.open_session(connect=connect, listen=listen)
-    sub = session.declare_subscriber(live.truth_key(arena, "*"), zenoh.handlers.FifoChannel(16384))
-    pubs: dict[str, object] = {}
+    sub = session.declare_subscriber(
+        live.truth_batch_key(arena, "*"), zenoh.handlers.FifoChannel(16384)
+    )
+    batch_pub = live.stream_publisher(session, live.pose_batch_key(arena))
+    pubs: dict[str, object] = {}  # per-vehicle pose publishers
+    listened: set[int] = set()  # vehicles whose per-vehicle pose key has a subscriber
+    slots: dict[tuple, np.ndarray] = {}  # a batch's ids -> their fleet slots
     faults = FaultBoard(session, arena, serve=True)
     token = live.declare_alive(session, arena, "mocap", role="mocap")
     stop = {"flag": False}
@@ -130,21 +141,24 @@ def run(
             elif now - deadline > 0.25:
                 t0 = now - k * period
             k += 1
-            # truth in (latest per vehicle)
+            # truth in (latest per vehicle): one batch per vehicle process
             while True:
                 s = sub.try_recv()
                 if s is None:
                     break
-                key = str(s.key_expr)
                 try:
-                    tr = msg.decode(s.payload.to_bytes(), msg.Truth)
+                    tb = msg.decode(s.payload.to_bytes(), msg.TruthBatch)
                 except msg.RejectedMessage:
                     rejected += 1
                     continue
-                i = fleet.slot(vehicle_of(key))
-                fleet.pos[i] = (tr.x, tr.y, tr.z)
-                fleet.quat[i] = (tr.qw, tr.qx, tr.qy, tr.qz)
-                fleet.t_truth[i] = now
+                ids = tuple(tb.ids)
+                idx = slots.get(ids)
+                if idx is None:
+                    idx = slots[ids] = np.array([fleet.slot(v) for v in ids], dtype=np.intp)
+                rows = np.array(tb.rows)
+                fleet.pos[idx] = rows[:, 0:3]
+                fleet.quat[idx] = rows[:, 3:7]
+                fleet.t_truth[idx] = now
             if k % 10 == 0 and faults.poll() or k == 1:
                 tab = faults.table
                 crashed = tab.any("mocap-crash")
@@ -161,28 +175,44 @@ def run(
                 fleet.ms, fleet.mp, fleet.pos, fleet.quat, fleet.have, fleet.out, fleet.seen
             )
             t_cap = now
-            for i in np.flatnonzero(fleet.seen[:n]):
-                vid = fleet.ids[i]
-                o = fleet.out[i]
-                pub = pubs.get(vid)
-                if pub is None:
-                    pub = pubs[vid] = live.stream_publisher(session, live.pose_key(arena, vid))
-                pub.put(
+            seen = np.flatnonzero(fleet.seen[:n])
+            if seen.size:
+                ids = fleet.ids
+                batch_pub.put(
                     msg.encode(
-                        msg.MocapPose(
-                            seq=int(fleet.ms["seq"][i]),
+                        msg.MocapBatch(
                             t=t_cap,
-                            x=float(o[0]),
-                            y=float(o[1]),
-                            z=float(o[2]),
-                            qw=float(o[3]),
-                            qx=float(o[4]),
-                            qy=float(o[5]),
-                            qz=float(o[6]),
+                            ids=[ids[i] for i in seen],
+                            seqs=fleet.ms["seq"][seen].tolist(),
+                            rows=fleet.out[seen].tolist(),
                         )
                     )
                 )
-                frames += 1
+                frames += int(seen.size)
+            if k % 50 == 1:  # 4 Hz: who listens to the per-vehicle keys
+                for vid in fleet.ids[len(pubs) :]:
+                    pubs[vid] = live.stream_publisher(session, live.pose_key(arena, vid))
+                listened = {i for i, vid in enumerate(fleet.ids) if live.matching(pubs[vid])}
+            if listened:
+                for i in seen:
+                    if i not in listened:
+                        continue
+                    o = fleet.out[i].tolist()
+                    pubs[fleet.ids[i]].put(
+                        msg.encode(
+                            msg.MocapPose(
+                                seq=int(fleet.ms["seq"][i]),
+                                t=t_cap,
+                                x=o[0],
+                                y=o[1],
+                                z=o[2],
+                                qw=o[3],
+                                qx=o[4],
+                                qy=o[5],
+                                qz=o[6],
+                            )
+                        )
+                    )
             if duration and now - t0 >= duration:
                 break
     finally:

@@ -9,7 +9,10 @@ The loop is the thin shell of principle 3 around the very functions the lockstep
   :func:`channels.messages.decode` (a payload that fails is counted in ``rejected_decode``) and hand
   the values to the firmware, which counts NaN / out-of-range / stale ones itself;
 * one compiled call steps every hosted vehicle (inputs in, firmware, plant);
-* truth pose at 200 Hz (for the mocap service), telemetry at 40 Hz, one liveliness token each.
+* truth pose at 200 Hz for the mocap service as ONE :class:`~channels.messages.TruthBatch` per tick
+  for all hosted vehicles (one Zenoh put, not K); the per-vehicle truth keys are still published,
+  but only while some subscriber (the dashboard, a test, a campaign recorder) matches them;
+* telemetry at exactly 30 Hz per vehicle (staggered over the steps), one liveliness token each.
 
 Vehicles power on resting on the floor, idle, and calibrate their gyros for 2 s (Sec. V-B); commands
 that arrive before the calibration ends are not applied. Zenoh is imported only by :func:`run`.
@@ -39,10 +42,18 @@ from vehicle.rng import seed_state
 
 DT = 1.25e-3
 TRUTH_EVERY = 4  # steps: 200 Hz
-TELEMETRY_EVERY = 20  # steps: 40 Hz
+TELEMETRY_HZ = 30  # per vehicle: 3 messages every 80 steps (800 Hz / 30 is not an integer)
+TEL_CYCLE = 80  # steps in which each vehicle sends TEL_PER_CYCLE telemetry messages
+TEL_PER_CYCLE = 3
+MATCH_EVERY = 200  # steps (0.25 s): re-check which per-vehicle truth keys have a subscriber
 FAULT_EVERY = 40  # steps: 20 Hz
 TELEMETRY_TRANSITIONS = 8
-RESYNC_BEHIND = 0.25  # s: further behind than this, the schedule is re-anchored (counted)
+RT_PRIORITY = int(os.environ.get("ARENA_RT_PRIORITY", "10"))  # SCHED_FIFO priority, 0: off
+# s: further behind than this, the schedule is re-anchored (counted) and the simulated world pauses
+# for the stall. It must stay below the firmware's command timeout (50 ms): sprinting through a
+# longer stall would replay it on the virtual clock with the commands that arrived meanwhile
+# already drained at its start, and the firmware would see a command timeout that never happened.
+RESYNC_BEHIND = 0.02
 
 # inbox rows: (vehicle index, seq, 10 values, flag)
 CMD_COLS = 8  # idx, seq, c, p, q, r, mocap_ok, unused
@@ -328,6 +339,17 @@ def truth(h: Hosted, row: list, t: float) -> msg.Truth:
     )
 
 
+def telemetry_schedule(k: int) -> list[list[int]]:
+    """For each step of an 80-step cycle, the hosted vehicles whose telemetry is due: each vehicle
+    exactly 3 times per 80 steps (30 Hz at 800 Hz), evenly spaced, the K vehicles staggered."""
+    sched: list[list[int]] = [[] for _ in range(TEL_CYCLE)]
+    for i in range(k):
+        off = (i * TEL_CYCLE) // max(k, 1)
+        for j in range(TEL_PER_CYCLE):
+            sched[(off + (j * TEL_CYCLE) // TEL_PER_CYCLE) % TEL_CYCLE].append(i)
+    return sched
+
+
 def warm_up() -> None:
     """Compile (or load from cache) the kernel before the clock starts."""
     fw, fp, ps, pp = new_fleet(["v01"])
@@ -347,6 +369,26 @@ def warm_up() -> None:
     set_link(lp.link, loss=0.5, delay=0.001)
     lp.put(b"x", 0.0)
     lp.pump(1.0)
+
+
+def realtime(priority: int = RT_PRIORITY) -> str:
+    """Give the calling thread SCHED_FIFO ``priority``, as flight firmware runs: a woken loop then
+    preempts ordinary work instead of queueing behind it, which with tens of processes on 2 cores
+    is what makes steps late (measured: 12 vehicles in 12 processes 3.2 % -> 0.15 % late).
+
+    Threads started afterwards inherit it: :func:`run` calls it at half the priority before
+    opening the Zenoh session (its I/O threads then deliver a command without waiting behind
+    ordinary work: p99 latency 4.6 -> 3.4 ms at 12 processes), and at full priority for the loop
+    after. The loop sleeps most of each period, and the kernel's RT throttling
+    (sched_rt_runtime_us) caps any runaway. ``ARENA_RT_PRIORITY=0`` (or no CAP_SYS_NICE, as in an
+    unprivileged container) leaves ordinary scheduling. Returns what it did, for the log."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return "normal scheduling"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return f"SCHED_FIFO {priority}"
+    except (OSError, PermissionError):
+        return "normal scheduling (no permission for SCHED_FIFO)"
 
 
 class _Stop(Exception):
@@ -378,6 +420,7 @@ def run(
     alive = np.ones(k, dtype=np.bool_)
     hosted = [Hosted(vid, i) for i, vid in enumerate(ids)]
 
+    realtime(RT_PRIORITY // 2)  # Zenoh's threads, started now, inherit this (below the loop's)
     session = live.open_session(connect=connect, listen=listen)
     cmd_subs, upd_subs, truth_pubs, tokens = [], [], [], []
     links = LinkSet()
@@ -397,6 +440,7 @@ def run(
             ),
         )
         tokens.append(live.declare_alive(session, arena, vid))
+    batch_pub = live.stream_publisher(session, live.truth_batch_key(arena, ids[0]))
     faults = FaultBoard(session, arena, serve=False)
 
     stop = {"flag": False}
@@ -411,20 +455,28 @@ def run(
     accepted = np.zeros(INBOX, dtype=np.bool_)
     truth_buf = np.zeros((k, 10))
     tel_buf = np.zeros(TEL_COLS)
+    tel_sched = telemetry_schedule(k)
+    tel_pubs = [links.get(vid, "telemetry") for vid in ids]
+    legacy: list[int] = []  # hosted vehicles whose per-vehicle truth key has a subscriber
+    batch_seq = 0
+    TruthBatch, encode = msg.TruthBatch, msg.encode
     # numba and zenoh leave ~10^5 long-lived objects: a full collection of them takes 20-50 ms,
     # as long as the command timeout. Freeze them so the cyclic GC never walks them again.
     gc.collect()
     gc.freeze()
     cmd_sent_ns = [0] * INBOX
     cmd_owner = [None] * INBOX
+    sched = realtime()
     steps = late = resyncs = 0
+    alive_all = True
+    live_idx = list(range(k))  # the hosted vehicles still alive (alive[] as a Python list)
     t0 = time.monotonic()
     mono = time.monotonic
     sleep = time.sleep
     decode = msg.decode
     Command, StateUpdate, Rejected = msg.Command, msg.StateUpdate, msg.RejectedMessage
     print(
-        f"arena vehicle: {', '.join(ids)} on {connect or listen} (arena {arena})",
+        f"arena vehicle: {', '.join(ids)} on {connect or listen} (arena {arena}, {sched})",
         file=log,
         flush=True,
     )
@@ -444,9 +496,7 @@ def run(
             t = steps * DT
             # ------------------------------------------------------------ inputs
             n_cmd = n_upd = 0
-            for i in range(k):
-                if not alive[i]:
-                    continue
+            for i in live_idx:
                 h = hosted[i]
                 sub = cmd_subs[i]
                 while n_cmd < INBOX:
@@ -506,23 +556,30 @@ def run(
                         h.cmd_latency_ms = (now_ns - cmd_sent_ns[j]) / 1e6
             steps += 1
             # ------------------------------------------------------------ outputs
-            # truth at 200 Hz, each vehicle on its own step of the 4 (no burst of K puts)
-            slot = steps % TRUTH_EVERY
-            if slot < k:
+            # truth at 200 Hz: all hosted vehicles in one message, one put
+            if steps % TRUTH_EVERY == 0:
                 pack_truth(ps, truth_buf)
-                for i in range(slot, k, TRUTH_EVERY):
+                batch_seq += 1
+                if alive_all:
+                    rows, bids = truth_buf.tolist(), ids
+                else:
+                    live_i = np.flatnonzero(alive)
+                    rows, bids = truth_buf[live_i].tolist(), [ids[i] for i in live_i]
+                if bids:
+                    batch_pub.put(encode(TruthBatch(seq=batch_seq, t=t, ids=bids, rows=rows)))
+                for i in legacy:  # the per-vehicle keys, for whoever listens to them
                     if alive[i]:
                         h = hosted[i]
                         h.truth_seq += 1
-                        truth_pubs[i].put(msg.encode(truth(h, truth_buf[i].tolist(), t)))
-            for i in range(k):
-                # each vehicle on its own step of the 20: the K messages spread over the period
-                if alive[i] and (steps + i) % TELEMETRY_EVERY == 0:
+                        truth_pubs[i].put(encode(truth(h, truth_buf[i].tolist(), t)))
+            if steps % MATCH_EVERY == 1:
+                legacy = [i for i in range(k) if alive[i] and live.matching(truth_pubs[i])]
+            # telemetry: exactly 30 Hz per vehicle, the K messages spread over the steps
+            for i in tel_sched[steps % TEL_CYCLE]:
+                if alive[i]:
                     h = hosted[i]
                     h.tel_seq += 1
-                    links.get(h.vid, "telemetry").put(
-                        msg.encode(telemetry(h, fw, t, steps, late, tel_buf)), now
-                    )
+                    tel_pubs[i].put(encode(telemetry(h, fw, t, steps, late, tel_buf)), now)
             links.pump(now)
             if steps % FAULT_EVERY == 0 and faults.poll():
                 for h in hosted:
@@ -535,6 +592,8 @@ def run(
                     if h.alive and faults.table.any("kill", h.vid):
                         h.alive = False
                         alive[h.index] = False
+                        alive_all = False
+                        live_idx = [j for j in range(k) if alive[j]]
                         tokens[h.index].undeclare()
                         print(f"arena vehicle: {h.vid} killed by fault", file=log, flush=True)
                 if not alive.any():
