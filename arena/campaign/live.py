@@ -1090,7 +1090,10 @@ TOLERANCE: dict[str, float] = {
     "time_emergency_hover": 0.01,  # s
     "time_crash_landing": 0.02,  # s
     "max_drift": 0.15,  # m: hover drift runs up to 2x the simulator's on a loaded host
-    "climb_in_hover": 0.02,  # m
+    # m: the emergency hover holds no height (30): climb is the open-loop integral of vz over
+    # 2 s, so the 1-2 cm/s vertical velocity the live ground station's tracking can leave at
+    # onset (the simulator starts from exact steady flight, vz = 0) moves it by 2-4 cm
+    "climb_in_hover": 0.05,
     "t_onset": 0.10,  # s
 }
 
