@@ -57,7 +57,8 @@ def publisher(port: int, n: int, tel_hz: float, truth_hz: float, seconds: float)
     s = zs.open_session("router", listen=[f"tcp/127.0.0.1:{port}"])
     ids = [f"b{i:02d}" for i in range(n)]
     tel_pubs = [s.declare_publisher(keys.telemetry("fma", v)) for v in ids]
-    tru_pubs = [s.declare_publisher(keys.truth("fma", v)) for v in ids]
+    # one vehicle process hosting all n: the batched truth the dashboard subscribes to
+    tru_pub = s.declare_publisher(keys.batch("fma", ids[0], "truth"))
     print("publisher ready", flush=True)
     t0 = time.monotonic()
     next_truth = next_tel = t0
@@ -66,16 +67,17 @@ def publisher(port: int, n: int, tel_hz: float, truth_hz: float, seconds: float)
         t = now - t0
         if now >= next_truth:
             next_truth += 1.0 / truth_hz
-            for i, p in enumerate(tru_pubs):
+            rows = []
+            for i in range(n):
                 a = 0.4 * t + 2 * math.pi * i / n
                 r = 1.0 + 3.0 * (i % 5) / 5
                 qz, qw = math.sin(a / 2), math.cos(a / 2)
-                p.put(msg.encode(msg.Truth(
-                    seq=seq, t=t, x=r * math.cos(a), y=r * math.sin(a), z=1.0 + (i % 7) * 0.8,
-                    qw=qw, qx=0.02, qy=0.03, qz=qz, vx=-0.4 * r * math.sin(a),
-                    vy=0.4 * r * math.cos(a),
-                )))  # fmt: skip
-                sent += 1
+                rows.append((
+                    r * math.cos(a), r * math.sin(a), 1.0 + (i % 7) * 0.8, qw, 0.02, 0.03, qz,
+                    -0.4 * r * math.sin(a), 0.4 * r * math.cos(a), 0.0,
+                ))  # fmt: skip
+            tru_pub.put(msg.encode(msg.TruthBatch(seq=seq, t=t, ids=ids, rows=rows)))
+            sent += n
         if now >= next_tel:
             next_tel += 1.0 / tel_hz
             for i, p in enumerate(tel_pubs):

@@ -225,5 +225,5 @@ def decode(payload: bytes, kind: type[msgspec.Struct]):
     except (msgspec.DecodeError, msgspec.ValidationError) as exc:
         raise RejectedMessage(str(exc)) from None
     if not finite(msg):
-        raise RejectedMessage("non-finite value")
+        raise RejectedMessage("non-finite value, or a batch whose lists differ in length")
     return msg

@@ -83,8 +83,10 @@ class Dashboard:
         self._tel = s.declare_subscriber(
             keys.vehicle(a, "*", "telemetry"), zenoh.handlers.RingChannel(8192)
         )
+        # the vehicle processes' batched truth (one message per process per 200 Hz tick): a
+        # per-vehicle truth subscription would make every process publish K puts more per tick
         self._truth = s.declare_subscriber(
-            keys.vehicle(a, "*", "truth"), zenoh.handlers.RingChannel(8192)
+            keys.batch(a, "*", "truth"), zenoh.handlers.RingChannel(1024)
         )
         self._fault = s.declare_subscriber(faults.events_key(a), zenoh.handlers.FifoChannel(1024))
         try:
@@ -188,20 +190,26 @@ class Dashboard:
                 fleet.rejected += 1
                 continue
             fleet.on_telemetry(tel, now)
-        # truth comes at up to 200 Hz per vehicle, several per frame: only the newest of each
-        # vehicle is decoded (trails and plots sample at <= 20 Hz, the scene at the frame rate)
+        # truth comes at 200 Hz per vehicle process, several per frame: only the newest batch of
+        # each process is decoded (trails and plots sample at <= 20 Hz, the scene at frame rate)
         newest: dict[str, object] = {}
         while (s := self._truth.try_recv()) is not None:
             n += 1
             newest[str(s.key_expr)] = s
-        for key, s in newest.items():
+        for s in newest.values():
             try:
-                vid, _ = keys.parse(key, self.arena)
-                tr = msg.decode(s.payload.to_bytes(), msg.Truth)
-            except (ValueError, msg.RejectedMessage):
+                batch = msg.decode(s.payload.to_bytes(), msg.TruthBatch)
+            except msg.RejectedMessage:
                 fleet.rejected += 1
                 continue
-            fleet.on_truth(vid, tr, now)
+            for vid, (x, y, z, qw, qx, qy, qz, vx, vy, vz) in zip(
+                batch.ids, batch.rows, strict=True
+            ):
+                tr = msg.Truth(
+                    seq=batch.seq, t=batch.t, x=x, y=y, z=z, qw=qw, qx=qx, qy=qy, qz=qz,
+                    vx=vx, vy=vy, vz=vz,
+                )  # fmt: skip
+                fleet.on_truth(vid, tr, now)
         while (s := self._fault.try_recv()) is not None:
             try:
                 ev = faults.decode_event(s.payload.to_bytes())
