@@ -28,6 +28,7 @@ import numpy as np
 from arena import missions
 from arena import offboard as ob
 from channels import messages as msg
+from channels.pacing import Pacer
 from vehicle.jit import jit
 from vehicle.process import RT_PRIORITY, realtime, spawn_position
 
@@ -375,9 +376,7 @@ def run(
     gc.collect()
     gc.freeze()
     realtime(RT_PRIORITY // 2)  # below the vehicles' 800 Hz loops
-    T0 = time.monotonic()
-    period = 0.002
-    k = 0
+    pacer = Pacer(0.002)
     n_cmd = n_upd = rejected = 0
     print(
         f"arena offboard: mission {spec.kind} on {connect or listen} (arena {arena})",
@@ -386,15 +385,9 @@ def run(
     )
     try:
         while not stop["flag"]:
-            deadline = T0 + k * period
-            now = time.monotonic()
-            if now < deadline:
-                time.sleep(deadline - now)
-                now = time.monotonic()
-            elif now - deadline > 0.25:
-                T0 = now - k * period
-            k += 1
-            t = now - T0 + 1.0  # offboard clock (> 0 so t_next_* start due)
+            now = pacer.tick()
+            k = pacer.k
+            t = now - pacer.t0 + 1.0  # offboard clock (> 0 so t_next_* start due)
             if k % 10 == 1:
                 while (s := alive.try_recv()) is not None:
                     vid = vehicle_of(str(s.key_expr), "vehicle")

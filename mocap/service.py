@@ -17,12 +17,12 @@ import gc
 import math
 import signal
 import sys
-import time
 import zlib
 
 import numpy as np
 
 from channels import messages as msg
+from channels.pacing import Pacer
 from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure
 from vehicle.jit import jit
 from vehicle.process import RT_PRIORITY, realtime
@@ -121,9 +121,8 @@ def run(
     # longer than the vehicles' command timeout. Freeze them so the GC never walks them again.
     gc.collect()
     gc.freeze()
-    period = 1.0 / rate_hz
-    t0 = time.monotonic()
-    k = 0
+    pacer = Pacer(1.0 / rate_hz)
+    t_start = pacer.t0
     rejected = frames = 0
     crashed = False
     print(
@@ -133,14 +132,8 @@ def run(
     )
     try:
         while not stop["flag"]:
-            deadline = t0 + k * period
-            now = time.monotonic()
-            if now < deadline:
-                time.sleep(deadline - now)
-                now = time.monotonic()
-            elif now - deadline > 0.25:
-                t0 = now - k * period
-            k += 1
+            now = pacer.tick()
+            k = pacer.k
             # truth in (latest per vehicle): one batch per vehicle process
             while True:
                 s = sub.try_recv()
@@ -213,7 +206,7 @@ def run(
                             )
                         )
                     )
-            if duration and now - t0 >= duration:
+            if duration and now - t_start >= duration:
                 break
     finally:
         for s, h in old.items():
