@@ -309,3 +309,33 @@ def test_rate_loop_26():
         lb = fw["l_model"][0]
         wdot = (lb - np.cross(w, inertia * w)) / inertia  # (3)
         np.testing.assert_allclose(wdot, gains * (wc - w), rtol=1e-9, atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# The plant's rotor drag acts at the hubs
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_rotor_drag_at_the_hubs_pitches_the_body_away_from_its_airspeed(axis):
+    """Rotor drag is the flapping tilt of the thrust, applied at the rotor plane hub_height above
+    the centre of mass: one step of a level vehicle moving at v with equal rotor thrusts gains
+    the body rate of that moment alone, h m (k v) / I, turning it to brake (q < 0 when moving
+    along +x, p > 0 along +y, by (16)), and none without the lever."""
+    from vehicle import plant
+
+    v, k, h, dt = 3.0, hb.ROTOR_DRAG, 0.05, hb.DT
+    f = np.full(4, hb.MASS * hb.G / 4)
+    rates = []
+    for lever in (h, 0.0):
+        pp = plant.PLANT_PARAMS.new(1, rotor_drag=k, hub_height=lever)
+        ps = plant.hover_state(1, 2.0)
+        ps["vel"][0][axis] = v
+        plant.step(ps[0], pp[0], f, 0.0, dt)
+        rates.append(ps["omega"][0].copy())
+    with_lever, without = rates
+    inertia = hb.I_YY if axis == 0 else hb.I_XX
+    expect = h * hb.MASS * k * v / inertia * dt
+    sign = -1.0 if axis == 0 else 1.0
+    rate_axis = 1 if axis == 0 else 0
+    assert with_lever[rate_axis] == pytest.approx(sign * expect, rel=1e-9)
+    np.testing.assert_allclose(without, 0.0, atol=ATOL)

@@ -32,6 +32,9 @@ PLANT_PARAMS = RecordSpec(
         Field("motor_tau", 0.0, doc="first-order motor time constant, s (0: instant, the paper)"),
         Field("rotor_drag", 0.0, doc="linear rotor drag, 1/s, in the rotor plane"),
         Field("rotor_drag_z", 0.0, doc="linear drag along body z, 1/s"),
+        Field(
+            "hub_height", 0.0, doc="rotor plane above the centre of mass, m: lever of rotor drag"
+        ),
         Field("frame_drag_xy", 0.0, doc="quadratic frame drag, 1/m"),
         Field("frame_drag_z", 0.0, doc="quadratic frame drag along body z, 1/m"),
         Field("inflow_gain", 0.0, doc="thrust change per axial airspeed, s/m"),
@@ -124,6 +127,11 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
     acc_y = r12 * c + r10 * dxb + r11 * dyb + r12 * dzb
     acc_z = r22 * c + r20 * dxb + r21 * dyb + r22 * dzb - p.g
 
+    # Rotor drag is the blade-flapping tilt of each rotor's thrust (Hoffmann et al. 2007): it acts
+    # at the hubs, hub_height above the centre of mass, so it also pitches the body away from its
+    # airspeed: moment (0, 0, h) x m (dx_rot, dy_rot, 0).
+    lx -= p.hub_height * p.m_B * (-p.rotor_drag * vb)
+    ly += p.hub_height * p.m_B * (-p.rotor_drag * ub)
     # eq (3): I w' = l - w x I w
     pw, qw_, rw = s.omega[0], s.omega[1], s.omega[2]
     dp = (lx - (qw_ * rw * (p.I_zz - p.I_yy))) / p.I_xx

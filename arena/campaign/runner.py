@@ -131,6 +131,7 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
         pp = b.pp[i]
         pp["rotor_drag"] = v.rotor_drag
         pp["rotor_drag_z"] = v.rotor_drag_z
+        pp["hub_height"] = v.hub_height
         pp["frame_drag_xy"] = v.frame_drag_xy
         pp["frame_drag_z"] = v.frame_drag_z
         pp["inflow_gain"] = v.inflow_gain

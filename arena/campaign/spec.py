@@ -60,6 +60,7 @@ class Vehicle(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # aerodynamics and actuators
     rotor_drag: Range(0.0, 10.0) = 0.0  # 1/s, linear in body-frame airspeed, rotor plane
     rotor_drag_z: Range(0.0, 10.0) = 0.0  # 1/s, linear along body z
+    hub_height: Range(-0.5, 0.5) = 0.0  # m, rotor plane above the centre of mass
     frame_drag_xy: Range(0.0, 10.0) = 0.0  # 1/m, quadratic
     frame_drag_z: Range(0.0, 10.0) = 0.0  # 1/m, quadratic
     inflow_gain: Range(0.0, 1.0) = 0.0  # s/m, thrust change per axial airspeed
