@@ -75,7 +75,7 @@ class MocapPose(msgspec.Struct, frozen=True, tag="pose"):
     """Motion capture, 200 Hz: position (m) and attitude quaternion (w, x, y, z) of one vehicle."""
 
     seq: Seq
-    t: float  # capture time on the mocap service's clock, s
+    t: float  # capture time (when the measured pose was true), the mocap service's clock, s
     x: Position
     y: Position
     z: Position
@@ -113,10 +113,14 @@ PoseRow = tuple[Position, Position, Position, float, float, float, float]
 
 class TruthBatch(msgspec.Struct, frozen=True, tag="truth-batch"):
     """Simulation only: the true poses of every vehicle a process hosts, one message per 200 Hz
-    tick (one Zenoh put instead of K). ``rows[i]`` belongs to ``ids[i]``."""
+    tick (one Zenoh put instead of K). ``rows[i]`` belongs to ``ids[i]``.
+
+    ``t`` is when the rows were true, on the publishing process's own clock (any origin, it must
+    only run forward at real-time rate): the mocap service maps it onto its own clock to stamp
+    the poses it measures from these rows (mocap.service.ClockMap)."""
 
     seq: Seq  # per publishing process
-    t: float  # the process's own clock, s
+    t: float  # when the rows were true, the process's own clock, s
     ids: list[Id]
     rows: list[TruthRow]
     schema: Schema = SCHEMA
@@ -124,14 +128,26 @@ class TruthBatch(msgspec.Struct, frozen=True, tag="truth-batch"):
 
 class MocapBatch(msgspec.Struct, frozen=True, tag="pose-batch"):
     """Motion capture, 200 Hz: one frame of every visible vehicle in one message (one put per
-    frame instead of one per vehicle). ``seqs[i]`` and ``rows[i]`` belong to ``ids[i]``, with the
-    meaning of :class:`MocapPose`'s ``seq`` and fields."""
+    frame instead of one per vehicle). ``seqs[i]``, ``rows[i]`` and ``ts[i]`` belong to
+    ``ids[i]``, with the meaning of :class:`MocapPose`'s ``seq``, fields and ``t``.
 
-    t: float  # capture time on the mocap service's clock, s
+    ``ts[i]`` is the capture time of ``rows[i]`` (when the pose it measures was true), which is
+    what an estimator must use: vehicles in different processes are captured at different times,
+    and none exactly at the frame time ``t``. ``ts`` is empty from a sender older than the field
+    (then ``t`` is the capture time of every row); it was added with a default, so old and new
+    peers still decode each other (the schema is unchanged)."""
+
+    t: float  # frame time, when the service made this frame, its own clock, s
     ids: list[Id]
     seqs: list[Seq]
     rows: list[PoseRow]
     schema: Schema = SCHEMA
+    ts: list[float] = []  # capture time of each row, the mocap service's clock, s
+
+
+def capture_times(batch: MocapBatch) -> list[float]:
+    """The capture time of every row of ``batch`` (``ts``, or ``t`` for each row if empty)."""
+    return batch.ts if batch.ts else [batch.t] * len(batch.ids)
 
 
 class Transition(msgspec.Struct, frozen=True):
@@ -193,10 +209,15 @@ def _batch_ok(msg) -> bool:
     """A batch: as many rows (and seqs) as ids, and every number finite (a NaN or inf anywhere
     makes the sum non-finite: one pass in C, no per-row Python)."""
     n = len(msg.ids)
-    if len(msg.rows) != n or (isinstance(msg, MocapBatch) and len(msg.seqs) != n):
+    if len(msg.rows) != n:
         return False
+    ts: list[float] = []
+    if isinstance(msg, MocapBatch):
+        ts = msg.ts
+        if len(msg.seqs) != n or len(ts) not in (0, n):
+            return False
     try:
-        return math.isfinite(msg.t) and math.isfinite(sum(map(sum, msg.rows)))
+        return math.isfinite(msg.t + sum(ts)) and math.isfinite(sum(map(sum, msg.rows)))
     except OverflowError:
         return False
 

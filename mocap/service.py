@@ -9,14 +9,31 @@ some subscriber (the dashboard, a campaign recorder) is listening to. Faults com
 :mod:`arena.faults`: ``occlude <id>`` hides one vehicle, ``mocap-outage`` hides all,
 ``mocap-crash`` silences the whole service (as when the commercial mocap software crashed in
 Orléans, Sec. VI).
+
+Timing (ARCHITECTURE.md, "Time"):
+
+* **Faults act at the next frame.** The fault board is polled every frame (about 1 us when nothing
+  changed, measured), so an event that has reached the service before frame k is honoured in
+  frame k, and a fault's expiry too; a vehicle seen for the first time starts under the faults in
+  force.
+* **A pose is stamped with the time its truth was valid**, not with the frame's loop time. Each
+  vehicle process stamps its TruthBatch on its own clock; the service maps that clock onto its own
+  monotonic one with :class:`ClockMap` (the least arrival-minus-truth-time seen lately, the arrival
+  taken in the subscriber's callback, not when the frame loop gets round to it). The stamp is then
+  early by no more than the truth's quickest delivery, tens of microseconds on one host, where the
+  loop time was 0-8 ms late and jittered with the phase between the two 200 Hz clocks. A truth
+  measured in two frames (its next one not yet arrived) carries the same stamp in both, so the
+  ground station's estimator sees the true time between two measured poses.
 """
 
 from __future__ import annotations
 
+import collections
 import gc
 import math
 import signal
 import sys
+import time
 import zlib
 
 import numpy as np
@@ -29,6 +46,46 @@ from vehicle.process import RT_PRIORITY, realtime
 from vehicle.rng import seed_state
 
 TRUTH_TIMEOUT = 0.1  # s without truth: the vehicle is gone, no frames for it
+CLOCK_WINDOW = 1.0  # s: a ClockMap keeps the least delay of the last 1-2 windows
+
+
+class ClockMap:
+    """Maps one vehicle process's clock onto this service's monotonic clock.
+
+    Every truth gives ``arrival - t``: the clock offset plus that message's delivery delay (>= 0).
+    The least of them over the last one to two :data:`CLOCK_WINDOW` s is the offset plus the
+    quickest delivery, so a stamp ``t + offset`` is never later than the truth's arrival and
+    early by no more than that quickest delivery. Windowed rather than all-time, so the map follows
+    a vehicle process that re-anchors its schedule after a stall (its world paused: its clock
+    falls behind ours) and a drifting clock on another host, within 1-2 s.
+    """
+
+    __slots__ = ("offset", "_cur", "_prev", "_t_rotate", "_t_last")
+
+    def __init__(self) -> None:
+        self.offset = math.inf
+        self._cur = self._prev = math.inf
+        self._t_rotate = -math.inf
+        self._t_last = -math.inf
+
+    def update(self, arrival: float, t: float) -> float:
+        """Fold in one truth (``t`` on its clock, arrived at ``arrival`` on ours); the offset.
+
+        A clock that goes backwards is a new one (the vehicle process was restarted under the same
+        ids): the map starts afresh rather than stamp its poses seconds in the past.
+        """
+        if t < self._t_last:
+            self._cur = self._prev = math.inf
+            self._t_rotate = -math.inf
+        self._t_last = t
+        if arrival >= self._t_rotate:
+            self._prev, self._cur = self._cur, math.inf
+            self._t_rotate = arrival + CLOCK_WINDOW
+        d = arrival - t
+        if d < self._cur:
+            self._cur = d
+        self.offset = min(self._cur, self._prev)
+        return self.offset
 
 
 @jit
@@ -41,7 +98,7 @@ def measure_all(ms, mp, pos, quat, have, out, seen) -> None:
 
 
 class Fleet:
-    """Per-vehicle mocap records, grown as vehicles appear."""
+    """Per-vehicle mocap records, grown as vehicles appear (``ids`` in order of appearance)."""
 
     def __init__(self, capacity: int = 16):
         self.ids: list[str] = []
@@ -54,12 +111,16 @@ class Fleet:
         pos = np.zeros((cap, 3))
         quat = np.zeros((cap, 4))
         quat[:, 0] = 1.0
-        t_truth = np.full(cap, -math.inf)
+        t_rx = np.full(cap, -math.inf)
+        t_cap = np.full(cap, -math.inf)
         if old is not None:
             n = len(old)
             ms[:n], mp[:n] = self.ms, self.mp
-            pos[:n], quat[:n], t_truth[:n] = self.pos, self.quat, self.t_truth
-        self.ms, self.mp, self.pos, self.quat, self.t_truth = ms, mp, pos, quat, t_truth
+            pos[:n], quat[:n] = self.pos, self.quat
+            t_rx[:n], t_cap[:n] = self.t_rx, self.t_cap
+        self.ms, self.mp, self.pos, self.quat = ms, mp, pos, quat
+        self.t_rx = t_rx  # arrival of the latest truth, our clock: is the vehicle still there?
+        self.t_cap = t_cap  # when that truth was valid, our clock: the pose's stamp
         self.out = np.zeros((cap, 7))
         self.seen = np.zeros(cap, dtype=np.bool_)
         self.have = np.zeros(cap, dtype=np.bool_)
@@ -102,19 +163,37 @@ def run(
     measure_all(fleet.ms, fleet.mp, fleet.pos, fleet.quat, fleet.have, fleet.out, fleet.seen)
     realtime(RT_PRIORITY // 2)  # as the vehicles (vehicle.process.realtime), Zenoh's threads too
     session = live.open_session(connect=connect, listen=listen)
+    # Truth arrives through a callback on Zenoh's network thread, which notes the arrival time
+    # (for ClockMap) and queues the bytes for the frame loop: a channel handler would give only
+    # the time the loop drains it, up to a whole frame later and phase-locked to the loop.
+    inbox: collections.deque = collections.deque(maxlen=16384)
+    mono = time.monotonic
+
+    def _on_truth(sample) -> None:
+        inbox.append((mono(), sample.payload.to_bytes()))
+
     sub = session.declare_subscriber(
-        live.truth_batch_key(arena, "*"), zenoh.handlers.FifoChannel(16384)
+        live.truth_batch_key(arena, "*"), zenoh.handlers.Callback(_on_truth, indirect=False)
     )
     batch_pub = live.stream_publisher(session, live.pose_batch_key(arena))
     pubs: dict[str, object] = {}  # per-vehicle pose publishers
     listened: set[int] = set()  # vehicles whose per-vehicle pose key has a subscriber
     slots: dict[tuple, np.ndarray] = {}  # a batch's ids -> their fleet slots
+    clocks: dict[tuple, ClockMap] = {}  # a batch's ids -> its publisher's clock
     faults = FaultBoard(session, arena, serve=True)
     token = live.declare_alive(session, arena, "mocap", role="mocap")
     stop = {"flag": False}
 
     def _on_signal(signum, frame):
         stop["flag"] = True
+
+    def apply_faults() -> bool:
+        """Fault table -> mocap state of every known vehicle; True while crashed."""
+        tab = faults.table
+        fleet.ms["outage"] = tab.any("mocap-outage")
+        for vid, i in fleet.index.items():
+            fleet.ms["visible"][i] = not tab.any("occlude", vid)
+        return tab.any("mocap-crash")
 
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     # numba and zenoh leave ~10^5 long-lived objects: a full collection of them takes 20-50 ms,
@@ -124,7 +203,8 @@ def run(
     pacer = Pacer(1.0 / rate_hz)
     t_start = pacer.t0
     rejected = frames = 0
-    crashed = False
+    crashed = apply_faults()
+    popleft = inbox.popleft
     print(
         f"arena mocap: {rate_hz:.0f} Hz on {connect or listen} (arena {arena})",
         file=log,
@@ -135,49 +215,49 @@ def run(
             now = pacer.tick()
             k = pacer.k
             # truth in (latest per vehicle): one batch per vehicle process
-            while True:
-                s = sub.try_recv()
-                if s is None:
-                    break
+            grew = False
+            while inbox:
+                t_rx, payload = popleft()
                 try:
-                    tb = msg.decode(s.payload.to_bytes(), msg.TruthBatch)
+                    tb = msg.decode(payload, msg.TruthBatch)
                 except msg.RejectedMessage:
                     rejected += 1
                     continue
                 ids = tuple(tb.ids)
                 idx = slots.get(ids)
                 if idx is None:
+                    n0 = len(fleet.ids)
                     idx = slots[ids] = np.array([fleet.slot(v) for v in ids], dtype=np.intp)
+                    clocks[ids] = ClockMap()
+                    grew |= len(fleet.ids) > n0
                 rows = np.array(tb.rows)
                 fleet.pos[idx] = rows[:, 0:3]
                 fleet.quat[idx] = rows[:, 3:7]
-                fleet.t_truth[idx] = now
-            if k % 10 == 0 and faults.poll() or k == 1:
-                tab = faults.table
-                crashed = tab.any("mocap-crash")
-                fleet.ms["outage"] = tab.any("mocap-outage")
-                for vid, i in fleet.index.items():
-                    fleet.ms["visible"][i] = not tab.any("occlude", vid)
+                fleet.t_rx[idx] = t_rx
+                fleet.t_cap[idx] = tb.t + clocks[ids].update(t_rx, tb.t)
+            # faults: every frame (a poll costs ~1 us), so a change acts at the next frame
+            if faults.poll() or grew:
+                crashed = apply_faults()
             if crashed:
                 continue
             n = len(fleet.ids)
             if n == 0:
                 continue
-            fleet.have[:n] = (now - fleet.t_truth[:n]) <= TRUTH_TIMEOUT
+            fleet.have[:n] = (now - fleet.t_rx[:n]) <= TRUTH_TIMEOUT
             measure_all(
                 fleet.ms, fleet.mp, fleet.pos, fleet.quat, fleet.have, fleet.out, fleet.seen
             )
-            t_cap = now
             seen = np.flatnonzero(fleet.seen[:n])
             if seen.size:
                 ids = fleet.ids
                 batch_pub.put(
                     msg.encode(
                         msg.MocapBatch(
-                            t=t_cap,
+                            t=now,
                             ids=[ids[i] for i in seen],
                             seqs=fleet.ms["seq"][seen].tolist(),
                             rows=fleet.out[seen].tolist(),
+                            ts=fleet.t_cap[seen].tolist(),
                         )
                     )
                 )
@@ -195,7 +275,7 @@ def run(
                         msg.encode(
                             msg.MocapPose(
                                 seq=int(fleet.ms["seq"][i]),
-                                t=t_cap,
+                                t=float(fleet.t_cap[i]),
                                 x=o[0],
                                 y=o[1],
                                 z=o[2],
@@ -211,6 +291,10 @@ def run(
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        try:
+            sub.undeclare()
+        except Exception:
+            pass
         try:
             token.undeclare()
         except Exception:
