@@ -98,8 +98,10 @@ def cmd_router(args) -> int:
     from channels.session import run_router
 
     listen = _endpoints(args.listen, "listen") or [DEFAULT_ENDPOINT]
-    print(f"arena router: listening on {', '.join(listen)}", file=sys.stderr, flush=True)
-    run_router(listen)
+    connect = _endpoints(args.connect, "connect")
+    also = f", linking to {', '.join(connect)}" if connect else ""
+    print(f"arena router: listening on {', '.join(listen)}{also}", file=sys.stderr, flush=True)
+    run_router(listen, connect=connect or None)
     return 0
 
 
@@ -125,9 +127,48 @@ def cmd_vehicle(args) -> int:
         if not 0.005 <= args.cmd_timeout <= 2.0:
             raise _usage(f"--cmd-timeout must be in 0.005..2 s, got {args.cmd_timeout}")
         fwp["cmd_timeout"] = args.cmd_timeout
+    errors = process.draw_fleet(ids, _model(args.model), _seed(args.seed))
     return process.run(
-        ids, connect, _arena_name(args.arena), duration=args.duration, firmware_params=fwp
+        ids,
+        connect,
+        _arena_name(args.arena),
+        duration=args.duration,
+        firmware_params=fwp,
+        errors=errors,
     )
+
+
+def _model(items: list[str] | None):
+    """The ``--model`` items as an arena.campaign.spec.Vehicle; a bad one is one UsageError line."""
+    from arena import errormodel
+
+    try:
+        return errormodel.parse(items)
+    except errormodel.ModelError as exc:
+        raise _usage(str(exc)) from None
+
+
+def _seed(seed: int) -> int:
+    if not 0 <= seed < 2**63:
+        raise _usage(f"--seed must be in 0..2^63-1, got {seed}")
+    return seed
+
+
+def _model_option(p, seed: bool = False) -> None:
+    p.add_argument(
+        "--model",
+        action="append",
+        metavar="FILE.toml|KEY=VALUE",
+        help="plant error model: a TOML file's [vehicle] table (a campaign file will do) and/or "
+        "KEY=VALUE of that table (repeatable, later wins); default the ideal vehicle",
+    )
+    if seed:
+        p.add_argument(
+            "--seed",
+            type=int,
+            default=0,
+            help="seeds each vehicle's draw of gyro bias and thrust factors, with its id",
+        )
 
 
 # -------------------------------------------------------------------------------------- mocap
@@ -165,6 +206,7 @@ def cmd_offboard(args) -> int:
     if not 0.005 <= args.mocap_timeout <= 1.0:
         raise _usage(f"--mocap-timeout must be in 0.005..1 s, got {args.mocap_timeout}")
     spec = ground.MissionSpec(
+        feedforward=_model(args.model).feedforward(),
         mocap_timeout=args.mocap_timeout,
         kind=args.mission,
         height=args.height,
@@ -344,7 +386,10 @@ def cmd_up(args) -> int:
         raise _usage(f"--vehicles must be in 0..200, got {args.vehicles}")
     if not 1 <= args.port <= 65535:
         raise _usage(f"--port must be in 1..65535, got {args.port}")
+    _model(args.model)  # refuse a bad model before anything starts
     return launcher.up(
+        model=args.model or [],
+        seed=_seed(args.seed),
         vehicles=args.vehicles,
         port=args.port,
         arena=_arena_name(args.arena),
@@ -368,6 +413,13 @@ def register(sub) -> None:
         metavar="ENDPOINT",
         help=f"endpoint to listen on, e.g. {DEFAULT_ENDPOINT} (repeatable)",
     )
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="another router to link to, e.g. the ground station's on a second host (repeatable;"
+        " retried until it answers)",
+    )
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("vehicle", help="run simulated vehicle(s) in real time at 800 Hz")
@@ -381,6 +433,7 @@ def register(sub) -> None:
         help="command-channel timeout of the firmware, s (default 0.05, FIRMWARE_PARAMS)",
     )
     p.add_argument("--duration", type=float, default=0.0, help="stop after S s (0: run on)")
+    _model_option(p, seed=True)
     _common(p)
     p.set_defaults(func=cmd_vehicle)
 
@@ -412,6 +465,7 @@ def register(sub) -> None:
         help="no frame for S s: mocap lost, commands carry the flag (default 0.05; sim 0.02)",
     )
     p.add_argument("--duration", type=float, default=0.0)
+    _model_option(p)
     _common(p)
     p.set_defaults(func=cmd_offboard)
 
@@ -480,4 +534,5 @@ def register(sub) -> None:
     p.add_argument("--dashboard-port", type=int, default=8080, help="dashboard HTTP port")
     p.add_argument("--duration", type=float, default=0.0, help="stop after S s (0: until Ctrl-C)")
     p.add_argument("--arena", default="fma")
+    _model_option(p, seed=True)
     p.set_defaults(func=cmd_up)

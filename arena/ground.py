@@ -67,6 +67,9 @@ class MissionSpec:
     # no frame for this long: mocap lost. The simulator's 20 ms (OFFBOARD_PARAMS) is 4 frames;
     # live, one descheduled Python process on a shared host can stall that long, so 50 ms here
     mocap_timeout: float = 0.05
+    # (drag_lin 1/s, drag_quad 1/m) fed forward by the controller: the fleet's identified drag,
+    # arena.campaign.spec.Vehicle.feedforward() of the model the vehicles fly (`--model`)
+    feedforward: tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass
@@ -103,6 +106,7 @@ class Ground:
             n = len(old)
             os[:n], op[:n], mi[:n] = self.os, self.op, self.mission
         op["mocap_timeout"] = self.spec.mocap_timeout
+        op["drag_lin"], op["drag_quad"] = self.spec.feedforward
         self.os, self.op, self.mission = os, op, mi
         self.active = np.zeros(cap, dtype=np.bool_)
         if old is not None:
@@ -113,9 +117,14 @@ class Ground:
     def add(self, vid: str, t: float) -> Track:
         tr = self.tracks.get(vid)
         if tr is not None:
-            if not tr.present:  # came back: start from scratch
+            if not tr.present:
+                # came back (its power back on after a kill, its process restarted, the router
+                # back): start from scratch, and forget what its old telemetry said, so that only
+                # fresh telemetry (idle after the power-on calibration) can take it off again
                 self._reset(tr, t)
                 tr.present = True
+                tr.phase = tr.reason = ""
+                tr.t_telemetry = -math.inf
             return tr
         i = len(self.by_index)
         if i >= len(self.os):

@@ -124,15 +124,24 @@ def plan(
     per_process: int = 1,
     dashboard: bool = True,
     dashboard_port: int = 8080,
+    model: list[str] | None = None,
+    seed: int = 0,
 ) -> list[Child]:
-    """The children of `arena up`, in start order; ``per_process <= 0``: auto_per_process."""
+    """The children of `arena up`, in start order; ``per_process <= 0``: auto_per_process.
+
+    ``model`` (the ``--model`` items, FILE.toml or KEY=VALUE) goes to every child that uses the
+    error model: the vehicles fly it (with ``--seed`` for their draws), the ground station feeds
+    its drag forward. (The mocap service measures with its own default noise: `arena mocap` does
+    not take a model yet.)"""
     ep = f"tcp/127.0.0.1:{port}"
     common = ["--connect", ep, "--arena", arena]
+    models = [a for item in model or [] for a in ("--model", item)]
     kids = [
         Child("router", arena_argv("router", "--listen", ep)),
         Child("mocap", arena_argv("mocap", *common)),
         Child(
-            "offboard", arena_argv("offboard", "--mission", mission, "--speed", str(speed), *common)
+            "offboard",
+            arena_argv("offboard", "--mission", mission, "--speed", str(speed), *models, *common),
         ),
     ]
     per = per_process if per_process > 0 else auto_per_process(vehicles)
@@ -142,7 +151,12 @@ def plan(
         vid = f"v{n + 1:02d}"
         name = vid if k == 1 else f"{vid}+{k - 1}"
         kids.append(
-            Child(f"vehicle {name}", arena_argv("vehicle", "--id", vid, "--count", str(k), *common))
+            Child(
+                f"vehicle {name}",
+                arena_argv(
+                    "vehicle", "--id", vid, "--count", str(k), *models, "--seed", str(seed), *common
+                ),
+            )
         )
         n += k
     if dashboard and _has_dashboard():
@@ -170,8 +184,12 @@ def up(
     duration: float = 0.0,
     log=sys.stderr,
     dashboard_port: int = 8080,
+    model: list[str] | None = None,
+    seed: int = 0,
 ) -> int:
-    kids = plan(vehicles, port, arena, mission, speed, per_process, dashboard, dashboard_port)
+    kids = plan(
+        vehicles, port, arena, mission, speed, per_process, dashboard, dashboard_port, model, seed
+    )
     stop = {"sig": 0}
 
     def _on_signal(signum, frame):

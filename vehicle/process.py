@@ -16,6 +16,17 @@ The loop is the thin shell of principle 3 around the very functions the lockstep
 
 Vehicles power on resting on the floor, idle, and calibrate their gyros for 2 s (Sec. V-B); commands
 that arrive before the calibration ends are not applied. Zenoh is imported only by :func:`run`.
+
+The plant flies an error model (a campaign's ``[vehicle]`` table, arena.campaign.spec.Vehicle,
+mapped by :func:`arena.errormodel.set_plant` exactly as the simulator maps it): drag, hub height,
+inflow, motor lag, gyro noise, and per-vehicle draws of thrust factors and residual gyro bias. The
+drawn bias is what the power-on calibration leaves behind (the simulator's trials start calibrated
+with exactly that error), so the plant's gyro takes it only once that calibration has finished.
+
+A ``kill`` fault cuts a vehicle's power: the firmware stops, telemetry and truth stop, the
+liveliness token goes, and the plant falls under gravity with the motors spinning down, onto the
+floor. When the fault is cleared or expires, the vehicle powers on again where it lies: fresh
+firmware (a new power-on calibration), level on the floor, a new token, telemetry again.
 """
 
 from __future__ import annotations
@@ -33,6 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from arena.errormodel import IDEAL_VEHICLE, Vehicle, draw_errors, set_plant, vehicle_seed
 from channels import messages as msg
 from vehicle import firmware, plant
 from vehicle.jit import jit
@@ -208,15 +220,35 @@ def step_hosted(fw, fp, ps, pp, alive, t, cmds, n_cmd, upds, n_upd, accepted) ->
     for i in range(fw.shape[0]):
         if alive[i]:
             cycle(fw[i], fp[i], ps[i], pp[i], t)
+        else:  # power cut (kill fault): no firmware, the plant falls with f_cmd held at zero
+            plant.step(ps[i], pp[i], fw[i].f_cmd, t, fp[i].dt)
+
+
+Errors = tuple[Vehicle, np.ndarray, np.ndarray]  # (model, residual gyro bias (3,), gamma (4,))
+
+
+def draw_fleet(ids: list[str], model: Vehicle = IDEAL_VEHICLE, seed: int = 0) -> list[Errors]:
+    """Per vehicle: the model and its own draw of gyro bias and thrust factors, seeded by
+    (``seed``, vehicle id) — the same vehicle gets the same errors whichever process hosts it."""
+    return [(model, *draw_errors(vehicle_seed(seed, vid), model)) for vid in ids]
 
 
 def new_fleet(
-    ids: list[str], firmware_params: dict | None = None, **plant_params
+    ids: list[str],
+    firmware_params: dict | None = None,
+    errors: list[Errors] | None = None,
+    **plant_params,
 ) -> tuple[np.ndarray, ...]:
-    """(fw, fp, ps, pp) for vehicles powered on, resting on their pads, idle."""
+    """(fw, fp, ps, pp) for vehicles powered on, resting on their pads, idle.
+
+    ``errors`` (one per id, default the ideal vehicle) fills each PLANT_PARAMS row as the simulator
+    does, except the gyro bias, which stays zero: :func:`run` applies it once the power-on
+    calibration is over (the bias is the calibration's residual)."""
     k = len(ids)
     fw, fp = firmware.new(k, **(firmware_params or {}))
     pp = plant.PLANT_PARAMS.new(k, **plant_params)
+    for i, (v, _bias, gamma) in enumerate(errors or []):
+        set_plant(pp[i], v, np.zeros(3), gamma)
     ps = plant.hover_state(k, 0.0)
     ps["on_floor"] = True
     for i, vid in enumerate(ids):
@@ -224,6 +256,32 @@ def new_fleet(
         ps["pos"][i] = (x, y, 0.0)
         ps["rng"][i] = seed_state(id_number(vid) & 0x7FFFFFFF, 1)
     return fw, fp, ps, pp
+
+
+def power_off(fw: np.ndarray, i: int) -> None:
+    """Cut vehicle i's power: the firmware stops where it is and the motors get no command (the
+    plant keeps their lag, so they spin down, and then falls: :func:`step_hosted`)."""
+    fw["f_cmd"][i] = 0.0
+
+
+def power_on(fw: np.ndarray, ps: np.ndarray, pp: np.ndarray, i: int, t: float) -> None:
+    """Power vehicle i on again where it lies: on the floor below where it was (if the power came
+    back before it landed, it is put down there), level at its heading, at rest, and with fresh
+    firmware whose power-on calibration starts now (calibration.accumulate times it from cal_t0).
+    Its gyro bias is cleared until that calibration ends, as at the first power-on."""
+    fresh, _ = firmware.new(1)
+    fw[i] = fresh[0]
+    fw["cal_t0"][i] = t
+    r = ps[i]
+    qw, qx, qy, qz = (float(q) for q in r["quat"])
+    psi = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))  # eq (10)
+    r["quat"] = (math.cos(0.5 * psi), 0.0, 0.0, math.sin(0.5 * psi))
+    r["pos"][2] = 0.0
+    r["vel"] = 0.0
+    r["omega"] = 0.0
+    r["f"] = 0.0
+    r["on_floor"] = True
+    pp["gyro_bias"][i] = 0.0
 
 
 # --------------------------------------------------------------------------------- the process
@@ -403,10 +461,13 @@ def run(
     listen: list[str] | None = None,
     log=sys.stderr,
     firmware_params: dict | None = None,
+    errors: list[Errors] | None = None,
 ) -> int:
     """Run the hosted vehicles until SIGINT/SIGTERM (or ``duration`` s, if > 0).
 
     ``firmware_params`` overrides FIRMWARE_PARAMS fields (e.g. ``cmd_timeout``) for every vehicle.
+    ``errors`` is each vehicle's plant error model and drawn errors (:func:`draw_fleet`, or a live
+    campaign's per-trial draws); None flies the ideal plant.
     """
     import zenoh
 
@@ -416,7 +477,10 @@ def run(
 
     warm_up()
     k = len(ids)
-    fw, fp, ps, pp = new_fleet(ids, firmware_params)
+    errors = errors or [(IDEAL_VEHICLE, np.zeros(3), np.ones(4))] * k
+    fw, fp, ps, pp = new_fleet(ids, firmware_params, errors)
+    residual_bias = [np.asarray(b, dtype=float) for _, b, _ in errors]
+    uncalibrated = list(range(k))  # vehicles whose gyro has not yet taken its residual bias
     alive = np.ones(k, dtype=np.bool_)
     hosted = [Hosted(vid, i) for i, vid in enumerate(ids)]
 
@@ -572,6 +636,11 @@ def run(
                         h = hosted[i]
                         h.truth_seq += 1
                         truth_pubs[i].put(encode(truth(h, truth_buf[i].tolist(), t)))
+            if uncalibrated and steps % TRUTH_EVERY == 0:
+                # the power-on calibration is over: from now on the gyro reads its residual bias
+                for i in [j for j in uncalibrated if fw["poweron_cal_done"][j]]:
+                    pp["gyro_bias"][i] = residual_bias[i]
+                    uncalibrated.remove(i)
             if steps % MATCH_EVERY == 1:
                 legacy = [i for i in range(k) if alive[i] and live.matching(truth_pubs[i])]
             # telemetry: exactly 30 Hz per vehicle, the K messages spread over the steps
@@ -589,15 +658,33 @@ def run(
                         continue
                     reset_link(pub.link)
                     set_link(pub.link, **st)
-                    if h.alive and faults.table.any("kill", h.vid):
-                        h.alive = False
-                        alive[h.index] = False
-                        alive_all = False
+                    killed = faults.table.any("kill", h.vid)
+                    if h.alive == killed:  # power cut, or the cut cleared / expired
+                        i = h.index
+                        h.alive = alive[i] = not killed
+                        alive_all = bool(alive.all())
                         live_idx = [j for j in range(k) if alive[j]]
-                        tokens[h.index].undeclare()
-                        print(f"arena vehicle: {h.vid} killed by fault", file=log, flush=True)
-                if not alive.any():
-                    break
+                        if killed:
+                            power_off(fw, i)
+                            tokens[i].undeclare()
+                            if i in uncalibrated:
+                                uncalibrated.remove(i)
+                            print(f"arena vehicle: {h.vid} killed by fault", file=log, flush=True)
+                            continue
+                        for sub in (cmd_subs[i], upd_subs[i]):  # what queued while it was off
+                            while sub.try_recv() is not None:
+                                pass
+                        power_on(fw, ps, pp, i, t)
+                        uncalibrated.append(i)
+                        h.held_cmds, h.n_transitions, h.transitions = 0, -1, []
+                        h.cmd_latency_ms = math.nan
+                        tokens[i] = live.declare_alive(session, arena, h.vid)
+                        x, y, _ = ps["pos"][i].tolist()
+                        print(
+                            f"arena vehicle: {h.vid} powered on again at ({x:+.2f}, {y:+.2f})",
+                            file=log,
+                            flush=True,
+                        )
             if duration and t >= duration:
                 break
     finally:

@@ -22,12 +22,18 @@ from dataclasses import dataclass
 import numpy as np
 
 from arena import sim
-from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Case, Vehicle
+from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Case
+from arena.errormodel import (
+    GAMMA_CLIP,  # noqa: F401 (re-exported; it lives with the draws)
+    draw_errors,
+    set_feedforward,
+    set_mocap,
+    set_plant,
+)
 from arena.missions import LINE
 
 REC_EVERY = 8  # steps between recorded rows: 800 Hz / 8 = 100 Hz
 CHUNK = 0.25  # s of simulated time per kernel call (one progress-bar tick)
-GAMMA_CLIP = (0.5, 1.5)  # a drawn thrust factor is kept physical
 
 VARIANTS = ("model", "ideal")
 
@@ -61,14 +67,6 @@ def trial_seed(seed: int, case_index: int, trial: int) -> int:
     """A 63-bit seed for one trial, independent of every other trial's."""
     state = np.random.SeedSequence([seed, case_index, trial]).generate_state(1, np.uint64)[0]
     return int(state >> np.uint64(1))
-
-
-def draw_errors(seed: int, v: Vehicle) -> tuple[np.ndarray, np.ndarray]:
-    """(gyro bias (3,), thrust factors (4,)) for one trial: N(0, sigma) per axis and per rotor."""
-    z = np.random.default_rng(seed).standard_normal(7)
-    bias = v.gyro_bias_sigma * z[:3]
-    gamma = np.clip(1.0 + v.thrust_factor_sigma * z[3:], *GAMMA_CLIP)
-    return bias, gamma
 
 
 def _fault_fields(c: Campaign, case: Case) -> dict[str, float]:
@@ -128,21 +126,10 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
         i = t.index
         v = vehicles[t.variant]
         case = c.case[t.case_index]
-        pp = b.pp[i]
-        pp["rotor_drag"] = v.rotor_drag
-        pp["rotor_drag_z"] = v.rotor_drag_z
-        pp["hub_height"] = v.hub_height
-        pp["frame_drag_xy"] = v.frame_drag_xy
-        pp["frame_drag_z"] = v.frame_drag_z
-        pp["inflow_gain"] = v.inflow_gain
-        pp["motor_tau"] = v.motor_tau
-        pp["gyro_noise"] = v.gyro_noise
-        pp["gyro_bias"] = t.gyro_bias
-        pp["gamma"] = t.gamma
-        b.mp[i]["pos_noise"] = v.mocap_pos_noise
-        b.mp[i]["att_noise"] = math.radians(v.mocap_att_noise_deg)
+        set_plant(b.pp[i], v, t.gyro_bias, t.gamma)  # the live vehicle process fills it alike
+        set_mocap(b.mp[i], v)
         op = b.op[i]
-        op["drag_lin"], op["drag_quad"] = v.feedforward()
+        set_feedforward(op, v)
         op["update_period"] = 1.0 / lk.update_rate_hz
         fp = b.fp[i]
         fp["zeta"] = fw.zeta
