@@ -42,6 +42,8 @@ OFFBOARD_PARAMS = RecordSpec(
         Field("misalign_theta", 0.0),
         Field("stationary_speed", 0.05, doc="m/s: below this for stationary_time, hovering still"),
         Field("stationary_time", 1.0, doc="s"),
+        Field("stationary_angle", 2.5e-3, doc="rad: the smoothed attitude may move this much"),
+        Field("stationary_tau", 0.2, doc="s: attitude smoothing for the stillness test"),
     ],
 )
 
@@ -63,6 +65,8 @@ OFFBOARD_STATE = RecordSpec(
         Field("t_next_ctrl", 0.0),
         Field("t_next_update", 0.0),
         Field("t_still", 0.0, doc="since when the vehicle is still"),
+        Field("att_smooth", 0.0, shape=(3,), doc="(phi, theta, psi) low-passed over tau"),
+        Field("att_still", 0.0, shape=(3,), doc="att_smooth when the still window began"),
         Field("cmd_seq", 0, "i8"),
         Field("upd_seq", 0, "i8"),
         Field("last_c", 0.0, doc="last commanded c while seeing the vehicle"),
@@ -89,6 +93,29 @@ MISSION = RecordSpec(
 
 
 @jit
+def still_attitude(os, op, gap: float) -> bool:
+    """Sec. V-B calibrates "in hover (as determined by the motion capture system)": the hover is
+    still only if the body does not turn either, or the gyro average takes in the true rate of
+    the re-trim that follows every bias correction (attitude change / window). True while the
+    attitude, low-passed over stationary_tau (the frames' 0.1 deg noise falls to ~0.01 deg),
+    stays within stationary_angle of where it was when the still window began."""
+    a = 1.0 if not (0.0 <= gap <= op.mocap_timeout) else min(1.0, gap / op.stationary_tau)
+    att = (os.phi, os.theta, os.psi)
+    still = True
+    for i in range(3):
+        os.att_smooth[i] += a * _wrap(att[i] - os.att_smooth[i])
+        if abs(_wrap(os.att_smooth[i] - os.att_still[i])) > op.stationary_angle:
+            still = False
+    return still
+
+
+@jit
+def _wrap(a: float) -> float:
+    """An angle difference in (-pi, pi]."""
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+@jit
 def frame_received(os, op, frame, t_capture: float, t_now: float, upd) -> bool:
     """A mocap frame arrived: update the estimate; True (and upd filled) if a state update is due.
 
@@ -96,11 +123,15 @@ def frame_received(os, op, frame, t_capture: float, t_now: float, upd) -> bool:
     The update is formed from this frame, so its age on arrival is the mocap latency plus the data
     channel's: the N of eqs (21)-(22).
     """
+    gap = t_capture - os.t_frame
     est.on_frame(os, op, frame, t_capture)
     os.t_frame_rx = t_now
     speed = math.sqrt(os.vel[0] ** 2 + os.vel[1] ** 2 + os.vel[2] ** 2)
-    if speed > op.stationary_speed or not est.mocap_ok(os, op, t_now):
-        os.t_still = t_now
+    turning = not still_attitude(os, op, gap)  # every frame: it also runs the smoothing
+    if turning or speed > op.stationary_speed or not est.mocap_ok(os, op, t_now):
+        os.t_still = t_now  # the still window starts again from here
+        for i in range(3):
+            os.att_still[i] = os.att_smooth[i]
     if t_now < os.t_next_update or not est.mocap_ok(os, op, t_now):
         return False
     os.t_next_update = max(os.t_next_update + op.update_period, t_now)

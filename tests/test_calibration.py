@@ -107,7 +107,7 @@ def test_hover_recovers_the_thrust_factors_end_to_end():
     b.fp["auto_calibrate"] = True
     b.fp["auto_calibrate"][m] = False  # a control: nothing may change without it
     sim.prepare(b)
-    seen = calibrations(b, 8.0)
+    seen = calibrations(b, 12.0)
     for i in range(m):
         assert len(seen[i]) >= 2, "the hover was never flagged stationary for 2 s"
         for _, g_hat, _ in seen[i]:
@@ -176,17 +176,16 @@ def test_hover_recalibrates_a_gyro_bias():
     """A bias that appeared since power-on (the firmware's estimate is 0) is found again in
     stationary hover, window after window, on six vehicles.
 
-    Tolerances, per window and axis: 3.5e-3 rad/s plus a re-trim term. The noise alone gives a
-    standard error of sigma / sqrt(1600) = 6.2e-4; on top, the true rate's 2 s mean is not zero
-    but the attitude change over the window / 2 s, with ~1-2 mrad of attitude jitter from the
-    mocap noise in the hover loop (measured spread ~8e-4 in all); 3.5e-3 is ~4.4 of those.
-    Re-trim: a bias *correction* Delta at the end of one window moves the hover attitude by
-    Delta / k (the ground station's attitude loop, k_att = 12 /s, yaw k_yaw = 3 /s, holds the
-    biased rate estimate at -k e) early in the next window, whose gyro mean then carries
-    Delta / (k T). The stationary flag only looks at translational speed, so that window still
-    counts: for the yaw axis and a 0.015 rad/s correction that is 2.5e-3 rad/s.
-    Systematic error: from the third window on (no large correction before it) the mean over
-    vehicles and windows must be within 6e-4 of b (~4 standard errors of a mean of ~12).
+    Tolerance, per window and axis: 2.5e-3 rad/s. The noise alone gives a standard error of
+    sigma / sqrt(1600) = 6.2e-4; on top, the true rate's 2 s mean is not zero but the attitude
+    change over the window / 2 s. A bias *correction* Delta moves the hover attitude by Delta / k
+    (the ground station's attitude loop, k_att = 12 /s, yaw k_yaw = 3 /s): for the yaw axis and
+    a 0.015 rad/s correction, 5 mrad, which a window taken during that re-trim would read as a
+    2.5e-3 rad/s bias error on its own. The stationary flag therefore also requires the smoothed
+    mocap attitude to stay within stationary_angle (2.5 mrad, i.e. at most 1.25e-3 rad/s over a
+    2 s window) -- with the re-trim counted (the flag on speed alone) the worst window was off by
+    3.5e-3. Systematic error: from the third window on the mean over vehicles and windows must be
+    within 6e-4 of b (~4 standard errors of a mean of ~12).
     """
     m = 6
     bias = np.array([0.02, -0.03, 0.015])
@@ -195,22 +194,50 @@ def test_hover_recalibrates_a_gyro_bias():
     b.pp["gyro_bias"] = bias
     b.pp["gyro_noise"] = hb.GYRO_NOISE_DENSITY
     sim.prepare(b)
-    seen = calibrations(b, 10.0)
-    k = np.array([b.op["k_att"][0], b.op["k_att"][0], b.op["k_yaw"][0]])
-    window = float(b.fp["bias_cal_time"][0])
+    seen = calibrations(b, 16.0)
     late = []
     for i in range(m):
         assert len(seen[i]) >= 3
-        before = [np.zeros(3), np.zeros(3)]  # the estimates before the last two corrections
         for j, (_, g_hat, b_hat) in enumerate(seen[i]):
-            retrim = np.abs(before[1] - before[0]) / (k * window)
-            assert np.all(np.abs(b_hat - bias) < 3.5e-3 + retrim), (j, b_hat - bias, retrim)
+            assert np.all(np.abs(b_hat - bias) < 2.5e-3), (i, j, b_hat - bias)
             np.testing.assert_allclose(g_hat, 1.0, rtol=3e-3)  # the true gamma is 1
-            before = [before[1], b_hat]
             if j >= 2:
                 late.append(b_hat - bias)
     assert len(late) >= m
     assert np.all(np.abs(np.mean(late, axis=0)) < 6e-4)
+
+
+def test_stationary_flag_waits_for_the_attitude_to_settle():
+    """Slow but turning is not still (Sec. V-B: a hover "as determined by the motion capture
+    system"): a vehicle hovering in place while it yaws at 2 mrad/s -- far below the speed
+    threshold -- is never flagged stationary for the 2 s a calibration window needs (a window
+    would read 2e-3 rad/s of true rate as bias); the same vehicle not yawing is."""
+
+    def longest_run(flags: list[float]) -> int:
+        best = run = 0
+        for f in flags:
+            run = run + 1 if f == 1.0 else 0
+            best = max(best, run)
+        return best
+
+    from arena.offboard import OFFBOARD_PARAMS, OFFBOARD_STATE, frame_received
+    from vehicle.rotation import euler_to_quat
+
+    flags = {}
+    for rate in (0.0, 2e-3):
+        op, os = OFFBOARD_PARAMS.new(1), OFFBOARD_STATE.new(1)
+        upd = np.zeros(10)
+        got = []
+        for k in range(int(4.0 / 0.005)):  # 4 s of 200 Hz frames
+            t = k * 0.005
+            qw, qx, qy, qz = euler_to_quat(rate * t, 0.0, 0.0)
+            frame = np.array([0.0, 0.0, 1.0, qw, qx, qy, qz])
+            if frame_received(os[0], op[0], frame, t, t, upd):
+                got.append(upd[9])
+        flags[rate] = got
+    window = int(2.0 * 10)  # 2 s of 10 Hz updates
+    assert longest_run(flags[0.0]) >= window
+    assert longest_run(flags[2e-3]) < window
 
 
 # ---------------------------------------------------------------------------------------------

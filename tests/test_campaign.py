@@ -326,6 +326,34 @@ def test_paper_campaign_file_matches_section_v_a():
     assert [k.initial_speed for k in ideal.case] == [k.initial_speed for k in c.case]
 
 
+def test_paper_campaign_reproduces_section_v_c():
+    """campaigns/paper_fig5.toml, as README runs it, against the paper's Sec. V-C: every mean
+    within +-30 % (speed after the 2 s hover from 0, 1, 2 and 4 m/s; from 8 m/s the floor hit
+    before the 2 s are up, its speed and the kinetic energy lost), and the overshoot: the final
+    velocity points opposite the initial one in every moving trial. One error model for all
+    cases. (The paper's slight climb from hover is not reproduced: README says why.)"""
+    from arena.campaign.compare import PAPER_FLOOR, PAPER_SPEED_AFTER_HOVER
+
+    c = msgspec.structs.replace(spec.load(CAMPAIGNS / "paper_fig5.toml"), ideal_too=False)
+    rows = metrics.trial_rows(runner.run(c))
+    by_speed: dict[float, list[dict]] = {}
+    for row in rows:
+        by_speed.setdefault(float(row["initial_speed"]), []).append(row)
+
+    def mean(v0: float, key: str) -> float:
+        return float(np.mean([r[key] for r in by_speed[v0]]))
+
+    for v0, paper in PAPER_SPEED_AFTER_HOVER.items():
+        assert mean(v0, "speed_after_hover") == pytest.approx(paper, rel=0.3), v0
+    for v0, paper in PAPER_FLOOR.items():
+        hits = [r for r in by_speed[v0] if r["outcome"] == "floor_in_hover"]
+        assert len(hits) > len(by_speed[v0]) / 2  # "hits the floor before 2 s"
+        assert mean(v0, "impact_speed") == pytest.approx(paper["impact_speed"], rel=0.3)
+        assert mean(v0, "ke_reduction") == pytest.approx(paper["ke_reduction"], rel=0.3)
+    moving = [r for r in rows if r["initial_speed"] > 0]
+    assert all(r["final_vx_sign"] == -1 for r in moving if not math.isnan(r["final_vx_sign"]))
+
+
 # ------------------------------------------------------------------------------------- analytic
 
 

@@ -26,6 +26,15 @@ ROTOR_SPEED_HOVER = (MASS * G / 4 / 5.57e-6) ** 0.5  # rad/s, ~469 [RotorPy k_et
 # = 0.447 /s. Check against [Paper] Sec. V-C: ~10 deg pitch in steady flight at 4 m/s needs
 # g tan(10 deg) / 4 m/s = 0.43 /s: the two independent sources agree within 4 %.
 ROTOR_DRAG = 4 * 1.19e-4 * ROTOR_SPEED_HOVER / MASS  # 1/s
+# Rotor drag is the blade-flapping tilt of each rotor's thrust vector (Hoffmann et al. 2007,
+# "Quadrotor helicopter flight dynamics and control: theory and experiment", by the authors of
+# the paper's ref [13]). The tilted thrust acts at the hub, so the same force also pitches the
+# body away from its airspeed, with the lever HUB_HEIGHT: the rotor plane above the centre of
+# mass. No identified value is published for the Hummingbird (RotorPy sets k_flap = 0); 5 cm is
+# our estimate from its layout (propellers on top of the motors at the arm tips, the battery
+# slung under the centre plate), uncertain by about +-2 cm. bench/fig5_sensitivity.py and README
+# show what 0, 3, 5 and 7 cm do to Fig. 5.
+HUB_HEIGHT = 0.05  # m
 # Parasitic (frame) drag, quadratic: c_D / m [RotorPy c_Dx, c_Dz].
 FRAME_DRAG_XY = 0.5e-2 / MASS  # 1/m
 FRAME_DRAG_Z = 1e-2 / MASS  # 1/m
