@@ -136,23 +136,31 @@ def open_session(
     return zenoh.open(make_config(mode, connect, listen, scouting, config_file))
 
 
-def router_config(listen: list[str] | str) -> zenoh.Config:
-    """Config of an in-process router listening on ``listen`` (multicast scouting off)."""
-    return make_config("router", listen=_endpoints(listen))
+def router_config(listen: list[str] | str, connect: list[str] | str | None = None) -> zenoh.Config:
+    """Config of an in-process router listening on ``listen`` (multicast scouting off) and, if
+    ``connect`` is given, linking to the routers there (a multi-host mesh: each host's processes
+    use their own router, and the routers carry the traffic between hosts)."""
+    return make_config(
+        "router", connect=None if not connect else _endpoints(connect), listen=_endpoints(listen)
+    )
 
 
 def run_router(
     listen: list[str] | str,
     stop: threading.Event | None = None,
     *,
+    connect: list[str] | str | None = None,
     ready: Callable[[], object] | None = None,
     config_file: str | None = None,
 ) -> None:
     """Run a Zenoh router (the Python API in router mode, no zenohd) until stopped.
 
     Blocks until ``stop`` is set or, when called from the main thread, SIGTERM/SIGINT arrives.
-    ``ready`` (e.g. ``event.set``) is called once the router listens. The session is closed on
-    return, which drops every client's link (their liveliness tokens disappear at once).
+    ``ready`` (e.g. ``event.set``) is called once the router listens. ``connect`` links it to other
+    routers; it opens whether or not they answer yet and keeps retrying (``connect/retry``), so
+    the routers of a mesh can start in any order and a lost link comes back by itself. The session
+    is closed on return, which drops every client's link (their liveliness tokens disappear at
+    once).
     """
     stop = stop if stop is not None else threading.Event()
     previous: dict[int, Any] = {}
@@ -161,9 +169,14 @@ def run_router(
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
         if config_file is None:
-            session = zenoh.open(router_config(listen))
+            session = zenoh.open(router_config(listen, connect))
         else:
-            session = open_session("router", listen=_endpoints(listen), config_file=config_file)
+            session = open_session(
+                "router",
+                connect=None if not connect else _endpoints(connect),
+                listen=_endpoints(listen),
+                config_file=config_file,
+            )
         try:
             if ready is not None:
                 ready()
@@ -350,11 +363,17 @@ def _main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--listen", "-l", action="append", help=f"endpoint (default {LOOPBACK_ROUTER})"
     )
+    parser.add_argument(
+        "--connect", "-c", action="append", help="another router's endpoint to link to"
+    )
     parser.add_argument("--config", help="zenoh config file (JSON5)")
     args = parser.parse_args(argv)
     listen = args.listen or [LOOPBACK_ROUTER]
     run_router(
-        listen, ready=lambda: print("router ready", *listen, flush=True), config_file=args.config
+        listen,
+        connect=args.connect,
+        ready=lambda: print("router ready", *listen, flush=True),
+        config_file=args.config,
     )
 
 

@@ -326,6 +326,88 @@ def test_query_without_queryable_is_empty(open_session) -> None:
 # --- router lifecycle ----------------------------------------------------------------------------
 
 
+def _arena_router(log, port: int, *connect: int) -> subprocess.Popen:
+    """`arena router` listening on ``port``, linking to the routers on ``connect`` ports."""
+    from arena.launcher import ARENA
+
+    argv = [*ARENA, "router", "--listen", f"tcp/127.0.0.1:{port}"]
+    for c in connect:
+        argv += ["--connect", f"tcp/127.0.0.1:{c}"]
+    with open(log, "wb") as f:
+        return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(DEADLINE)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(DEADLINE)
+
+
+def _delivered(pub_session: zenoh.Session, sub_session: zenoh.Session, key: str) -> bytes:
+    """Put on ``key`` from one session until the other receives it (routes take a moment)."""
+    sub = zs.queue_subscriber(sub_session, key)
+    pub = zs.data_publisher(pub_session, key)
+    end = time.monotonic() + DEADLINE
+    n = 0
+    while time.monotonic() < end:
+        n += 1
+        pub.put(messages.encode(command(n)))
+        got = sub.try_recv()
+        if got is None:
+            time.sleep(0.05)
+            got = sub.try_recv()
+        if got is not None:
+            return got.payload.to_bytes()
+    raise AssertionError(f"{key}: nothing crossed between the two routers in {DEADLINE} s")
+
+
+def test_arena_router_connect_links_two_routers(tmp_path) -> None:
+    """`arena router --connect EP`: a client of one router and a client of the other hear each
+    other, both ways. The linking router starts first, before the one it links to exists: it
+    keeps retrying, so the routers of a mesh can start in any order."""
+    from arena.launcher import wait_port
+
+    port_a, port_b = free_port(), free_port()
+    b = _arena_router(tmp_path / "b.log", port_b, port_a)  # links to A, which is not up yet
+    a = None
+    sessions: list[zenoh.Session] = []
+    try:
+        assert wait_port("127.0.0.1", port_b, DEADLINE), (tmp_path / "b.log").read_text()
+        a = _arena_router(tmp_path / "a.log", port_a)
+        assert wait_port("127.0.0.1", port_a, DEADLINE), (tmp_path / "a.log").read_text()
+        on_a = zs.open_session("client", connect=[f"tcp/127.0.0.1:{port_a}"])
+        sessions.append(on_a)
+        on_b = zs.open_session("client", connect=[f"tcp/127.0.0.1:{port_b}"])
+        sessions.append(on_b)
+        # each client sees only its own router
+        assert len(on_a.info.routers_zid()) == 1 and len(on_b.info.routers_zid()) == 1
+        assert on_a.info.routers_zid() != on_b.info.routers_zid()
+        got = _delivered(on_a, on_b, "test/a2b")
+        assert messages.decode(got, messages.Command).c == 9.81
+        got = _delivered(on_b, on_a, "test/b2a")
+        assert messages.decode(got, messages.Command).c == 9.81
+    finally:
+        for s in sessions:
+            s.close()
+        for proc in (b, a):
+            if proc is not None:
+                _stop(proc)
+    assert b.returncode == 0 and a.returncode == 0, (b.returncode, a.returncode)
+
+
+def test_router_config_connect() -> None:
+    get = lambda c, k: json.loads(c.get_json(k))  # noqa: E731
+    cfg = zs.router_config("tcp/127.0.0.1:7999", connect="tcp/127.0.0.1:7998")
+    assert get(cfg, "mode") == "router"
+    assert get(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7998"]
+    assert get(cfg, "listen/endpoints") == ["tcp/127.0.0.1:7999"]
+    assert get(zs.router_config("tcp/127.0.0.1:7999"), "connect/endpoints") == []
+
+
 def test_run_router_stops_and_then_clients_cannot_connect(router) -> None:
     s = zs.open_session("client", connect=[router.endpoint])
     assert len(s.info.routers_zid()) == 1
