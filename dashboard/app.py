@@ -225,10 +225,13 @@ class Dashboard:
                 except ValueError:
                     continue
                 tag = f"{role}/{pid}"
-                if s.kind == zenoh.SampleKind.DELETE:
-                    self.alive.discard(tag)
-                else:
+                present = s.kind != zenoh.SampleKind.DELETE
+                if present:
                     self.alive.add(tag)
+                else:
+                    self.alive.discard(tag)
+                if role == "vehicle":  # a vehicle's token gone: it is lost (state.py), not frozen
+                    fleet.on_alive(pid, present, now)
         before = dict(self.table.faults)
         if self.table.expire():
             for fid, f in before.items():

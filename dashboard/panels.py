@@ -42,21 +42,36 @@ def fleet_html(rows: list[dict]) -> str:
     )
     body = []
     for r in rows:
-        rgb = st.STALE_COLOR if r["stale"] else st.phase_color(r["phase"])
+        lost = r.get("lost", False)
+        rgb = st.phase_color(st.LOST) if lost else st.STALE_COLOR if r["stale"] else None
+        rgb = rgb or st.phase_color(r["phase"])
         phase = r["phase"].replace("_", " ")
-        if r["stale"]:
+        if lost:  # its last phase and link ages mean nothing now: say it is gone, and since when
+            last = r.get("last_phase", "unknown").replace("_", " ")
+            phase = f"LOST {st.fmt_age(r.get('lost_for', math.nan))} (was {last})"
+        elif r["stale"]:
             phase += " (no telemetry)"
         mocap = {None: "–", True: "seen", False: "LOST"}[r["mocap_ok"]]
+        cells = (
+            ("–", "–", "–", "–", f"{st.fmt_num(r['height'], ' m', 2)} last")
+            if lost
+            else (
+                st.fmt_age(r["cmd_age"]),
+                st.fmt_age(r["update_age"]),
+                mocap,
+                st.fmt_num(r["speed"], " m/s", 1),
+                st.fmt_num(r["height"], " m", 2),
+            )
+        )
         vid = html.escape(r["id"])
         body.append(
             f'<tr class="arena-vehicle" data-vehicle="{vid}" data-phase="{html.escape(r["phase"])}"'
-            f' data-color="{r["color"]}" data-stale="{int(r["stale"])}"'
+            f' data-color="{r["color"]}" data-stale="{int(r["stale"])}" data-lost="{int(lost)}"'
             f' data-since="{r.get("phase_since", math.nan):.3f}"'
             f' style="background:{_hex(rgb)};color:{_text_on(rgb)}">'
             f"<td><b>{vid}</b></td><td>{html.escape(phase)}</td>"
-            f"<td>{st.fmt_age(r['cmd_age'])}</td><td>{st.fmt_age(r['update_age'])}</td>"
-            f"<td>{mocap}</td><td>{st.fmt_num(r['speed'], ' m/s', 1)}</td>"
-            f"<td>{st.fmt_num(r['height'], ' m', 2)}</td></tr>"
+            + "".join(f"<td>{html.escape(c)}</td>" for c in cells)
+            + "</tr>"
         )
     if not body:
         body.append('<tr><td colspan="7"><i>waiting for telemetry…</i></td></tr>')
@@ -68,13 +83,26 @@ def fleet_html(rows: list[dict]) -> str:
 
 
 def banner_html(
-    text: str | None, n_vehicles: int, n_emergency: int, recent: list[str] | None = None
+    text: str | None,
+    n_vehicles: int,
+    n_emergency: int,
+    recent: list[str] | None = None,
+    lost: str | None = None,
+    n_lost: int = 0,
 ) -> str:
-    state = "emergency" if text else "recent" if recent else "ok"
+    """The banner: red while any vehicle is in the fail-safe, violet while any is lost (both, in
+    red, when both), amber for a few seconds after an emergency ended, else a quiet line."""
+    state = "emergency" if text else "lost" if lost else "recent" if recent else "ok"
     attrs = (
         f'id="arena-dashboard-state" data-banner="{state}" data-vehicles="{n_vehicles}"'
-        f' data-emergencies="{n_emergency}"'
+        f' data-emergencies="{n_emergency}" data-lost="{n_lost}"'
     )
+    if not text and lost:
+        return (
+            f'<div {attrs} style="padding:10px;border-radius:8px;background:{_hex(st.LOST_COLOR)};'
+            "color:#fff;font-size:1.2em;font-weight:800;border:4px solid #2a0845;"
+            f'text-align:center">✖ {html.escape(lost)}</div>'
+        )
     if not text and recent:
         return (
             f'<div {attrs} style="padding:6px 8px;border-radius:6px;background:#ffb300;'
@@ -89,7 +117,7 @@ def banner_html(
     return (
         f'<div {attrs} style="padding:12px;border-radius:8px;background:#d00000;color:#fff;'
         'font-size:1.35em;font-weight:800;border:4px solid #700;text-align:center">'
-        f"⚠ {html.escape(text)}</div>"
+        f"⚠ {html.escape(text)}" + (f"<br>✖ {html.escape(lost)}" if lost else "") + "</div>"
     )
 
 
@@ -117,9 +145,14 @@ def transitions_html(transitions: list) -> str:
     )
 
 
-def faults_html(active: list) -> str:
+def faults_html(active: list, duration: float | None = None) -> str:
+    """The faults in force; ``data-duration`` carries the duration field as the server has it (0:
+    until cleared), so a page can tell its edit arrived before it clicks a fault button."""
+    attrs = 'id="arena-active-faults"' + (
+        f' data-duration="{duration:g}"' if duration is not None else ""
+    )
     if not active:
-        return "<i>no active faults</i>"
+        return f"<div {attrs}><i>no active faults</i></div>"
     now = time.time()
     items = []
     for f in active:
@@ -128,7 +161,9 @@ def faults_html(active: list) -> str:
             f"<div>{html.escape(f.kind)} {html.escape(f.target or 'all')} "
             f"[{html.escape(f.source)}] {left}</div>"
         )
-    return '<div style="font-family:monospace;font-size:0.75em">' + "".join(items) + "</div>"
+    return (
+        f'<div {attrs} style="font-family:monospace;font-size:0.75em">' + "".join(items) + "</div>"
+    )
 
 
 class Panels:
@@ -143,6 +178,7 @@ class Panels:
         self._up = up
         self._last: dict[str, object] = {}
         self._emergency_ids: set[str] = set()
+        self._lost_ids: set[str] = set()
         self._notified: dict[str, float] = {}
         self._plot_t = -math.inf
         self._vehicle_groups: dict[str, object] = {}
@@ -276,23 +312,31 @@ class Panels:
         em = fleet.emergencies()
         text = fleet.banner(now)
         recent = fleet.recent_emergencies(now)
-        self._set("banner", self.banner, "content", banner_html(text, len(ids), len(em), recent))
+        lost = fleet.lost()
+        lost_text = fleet.lost_banner(now)
+        self._set(
+            "banner",
+            self.banner,
+            "content",
+            banner_html(text, len(ids), len(em), recent, lost_text, len(lost)),
+        )
         for vid in sorted(set(em) - self._emergency_ids):
             v = fleet.vehicles[vid]
             if now - self._notified.get(vid, -math.inf) < NOTIFY_COOLDOWN:
                 continue  # a flickering vehicle: the banner shows it, don't pile up toasts
             self._notified[vid] = now
-            for client in list(self.server.get_clients().values()):
-                try:  # notifications are per client in viser 1.x
-                    client.add_notification(
-                        f"EMERGENCY: {vid}",
-                        f"{v.phase.replace('_', ' ')} ({v.telemetry.reason})",
-                        color="red",
-                        auto_close_seconds=6.0,
-                    )
-                except Exception:  # a client that just left
-                    pass
+            self._notify(
+                f"EMERGENCY: {vid}", f"{v.phase.replace('_', ' ')} ({v.telemetry.reason})", "red"
+            )
         self._emergency_ids = set(em)
+        for vid in sorted(set(lost) - self._lost_ids):
+            v = fleet.vehicles[vid]
+            self._notify(
+                f"LOST: {vid}",
+                f"liveliness token gone (was {v.last_phase.replace('_', ' ')})",
+                "violet",
+            )
+        self._lost_ids = set(lost)
         alive = ", ".join(sorted(dash.alive)) or "–"
         self._set(
             "status",
@@ -301,9 +345,17 @@ class Panels:
             f"scene {dash.fps:.0f} Hz · {len(ids)} vehicles · alive: {alive}"
             + (f" · rejected {fleet.rejected}" if fleet.rejected else ""),
         )
-        self._set("active", self.active, "content", faults_html(dash.table.active()))
+        dur = float(self.duration.value or 0.0)
+        self._set("active", self.active, "content", faults_html(dash.table.active(), dur))
         self._set("log", self.log, "content", log_html(fleet.log.lines(30)))
         self._update_vehicle(now)
+
+    def _notify(self, title: str, body: str, color: str) -> None:
+        for client in list(self.server.get_clients().values()):
+            try:  # notifications are per client in viser 1.x
+                client.add_notification(title, body, color=color, auto_close_seconds=6.0)
+            except Exception:  # a client that just left
+                pass
 
     def _sync_vehicles(self, ids: list[str]) -> None:
         if ids and tuple(ids) != tuple(o for o in self.dropdown.options if o != NO_VEHICLE):
@@ -329,13 +381,21 @@ class Panels:
             return
         r = self.dash.fleet.row(vid, now)
         tm = v.telemetry
-        info = (
-            f'<div id="arena-vehicle-info" data-selected="{html.escape(vid)}">'
-            f"<b>{html.escape(vid)}</b> · {html.escape(r['phase'])}"
-            f" ({html.escape(r['reason'] or '–')}) · speed {st.fmt_num(r['speed'], ' m/s')}"
-            f" · height {st.fmt_num(r['height'], ' m')}"
-        )
-        if tm is not None:
+        e = html.escape(vid)
+        info = f'<div id="arena-vehicle-info" data-selected="{e}"><b>{e}</b>'
+        if v.lost:  # what it last said is history: say so, and where it was
+            info += (
+                f" · <b>LOST</b>: liveliness token gone {st.fmt_age(r['lost_for'])} ago; last"
+                f" {html.escape(v.last_phase.replace('_', ' '))} at height"
+                f" {st.fmt_num(r['height'], ' m')}. It comes back when its token does."
+            )
+        else:
+            info += (
+                f" · {html.escape(r['phase'])} ({html.escape(r['reason'] or '–')})"
+                f" · speed {st.fmt_num(r['speed'], ' m/s')}"
+                f" · height {st.fmt_num(r['height'], ' m')}"
+            )
+        if tm is not None and not v.lost:
             info += (
                 f"<br>steps {tm.steps} · late {tm.late_steps} · rejected cmd/upd/decode "
                 f"{tm.rejected_cmd}/{tm.rejected_update}/{tm.rejected_decode} · stale cmd "

@@ -3,7 +3,10 @@
 Handles are created once and updated in place; the caller batches a frame's updates inside
 ``server.atomic()``. All vehicles are one batched mesh (one message per frame whatever the fleet
 size, per-instance phase colors, and clicks report the instance index), the ghosts at the onboard
-estimate another, and all trails one line-segment node.
+estimate another, and all trails one line-segment node. Lost vehicles (liveliness token gone, see
+dashboard/state.py) leave the live mesh for a translucent violet one at their last known pose,
+labelled "<id> LOST", without trail or ghost: an operator sees at once that they are gone, and where
+they were last.
 """
 
 from __future__ import annotations
@@ -151,6 +154,9 @@ class ArenaScene:
         self._verts, self._faces = quadrocopter_mesh()
         self._body = None
         self._ghost = None
+        self._lost = None  # the translucent markers of lost vehicles
+        self.lost_ids: list[str] = []
+        self._label_text: dict[str, str] = {}
         self._labels: dict[str, object] = {}
         self._label_pos: dict[str, np.ndarray] = {}
         self._colors = np.zeros((0, 3), dtype=np.uint8)
@@ -232,25 +238,68 @@ class ArenaScene:
         )
         self._colors = colors.copy()
 
-        @self._body.on_click
+        self._on_click(self._body, ids)
+        self.ids = list(ids)
+
+    def _on_click(self, handle, ids: list[str]) -> None:
+        @handle.on_click
         def _(ev) -> None:
             i = ev.instance_index
-            if i is not None and 0 <= i < len(self.ids) and self.on_select is not None:
-                self.on_select(self.ids[i])
+            if i is not None and 0 <= i < len(ids) and self.on_select is not None:
+                self.on_select(ids[i])
 
+    def _rebuild_lost(self, fleet: st.FleetState, lost: list[str]) -> None:
+        """The lost set changed: one translucent batched node at their last known poses."""
+        if self._lost is not None:
+            self._lost.remove()
+            self._lost = None
+        self.lost_ids = list(lost)
+        if not lost:
+            return
+        pos = np.array([fleet.vehicles[vid].position() for vid in lost], dtype=np.float32)
+        wxyz = np.array([self._pose(fleet.vehicles[vid])[1] for vid in lost], dtype=np.float32)
+        self._lost = self.server.scene.add_batched_meshes_simple(
+            "/vehicles/lost",
+            self._verts,
+            self._faces,
+            batched_wxyzs=wxyz,
+            batched_positions=pos,
+            batched_colors=np.tile(np.array(st.LOST_COLOR, dtype=np.uint8), (len(lost), 1)),
+            opacity=0.5,
+            lod="off",
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+        self._on_click(self._lost, self.lost_ids)
+
+    def _sync_labels(self, live: list[str], lost: list[str]) -> None:
+        """One label per drawn vehicle: its ID, or "<id> LOST"."""
+        sc = self.server.scene
+        want = {vid: vid for vid in live} | {vid: f"{vid} LOST" for vid in lost}
         for vid in list(self._labels):
-            if vid not in ids:
+            if vid not in want:
                 self._labels.pop(vid).remove()
                 self._label_pos.pop(vid, None)
-        for vid in ids:
+                self._label_text.pop(vid, None)
+        for vid, text in want.items():
             if vid not in self._labels:
                 self._labels[vid] = sc.add_label(
-                    f"/vehicles/labels/{vid}",
-                    vid,
-                    anchor="bottom-center",
-                    font_screen_scale=1.1,
+                    f"/vehicles/labels/{vid}", text, anchor="bottom-center", font_screen_scale=1.1
                 )
-        self.ids = list(ids)
+                self._label_text[vid] = text
+            elif self._label_text.get(vid) != text:
+                self._labels[vid].text = text
+                self._label_text[vid] = text
+
+    @staticmethod
+    def _pose(v: st.VehicleState) -> tuple[tuple, tuple]:
+        """(position, unit wxyz) of a vehicle: truth if known, else its onboard estimate."""
+        tr, tm = v.truth, v.telemetry
+        if tr is not None:
+            q = np.array((tr.qw, tr.qx, tr.qy, tr.qz))
+            nq = float(np.linalg.norm(q))
+            return (tr.x, tr.y, tr.z), tuple(q / nq) if nq > 0 else (1.0, 0.0, 0.0, 0.0)
+        return (tm.x, tm.y, tm.z), st.euler_to_quat(tm.phi, tm.theta, tm.psi)
 
     def set_ghosts(self, on: bool) -> None:
         self.show_ghosts = bool(on)
@@ -265,8 +314,23 @@ class ArenaScene:
     def update(self, fleet: st.FleetState, now: float, trails: bool = True) -> None:
         """Push the fleet's current poses and colors to the scene; when ``trails``, also the
         trails and the ID labels (the caller sets it at its slower trail rate)."""
-        ids = [vid for vid in fleet.ids() if fleet.vehicles[vid].position() is not None]
+        drawn = [vid for vid in fleet.ids() if fleet.vehicles[vid].position() is not None]
+        ids = [vid for vid in drawn if not fleet.vehicles[vid].lost]
+        lost = [vid for vid in drawn if fleet.vehicles[vid].lost]
+        lost_changed = lost != self.lost_ids
+        if lost_changed:
+            self._rebuild_lost(fleet, lost)
         if not ids:
+            if self.ids:  # the last live vehicle went: nothing left in the live meshes
+                for h in (self._body, self._ghost):
+                    if h is not None:
+                        h.remove()
+                self._body = self._ghost = None
+                self.ids = []
+                self._update_trails(fleet, [], now)
+            if lost_changed:
+                self._sync_labels([], lost)
+                self._place_labels(fleet, lost, np.zeros((0, 3), dtype=np.float32))
             return
         n = len(ids)
         pos = np.zeros((n, 3), dtype=np.float32)
@@ -276,15 +340,8 @@ class ArenaScene:
         colors = np.zeros((n, 3), dtype=np.uint8)
         for i, vid in enumerate(ids):
             v = fleet.vehicles[vid]
-            tr, tm = v.truth, v.telemetry
-            if tr is not None:
-                pos[i] = (tr.x, tr.y, tr.z)
-                q = np.array((tr.qw, tr.qx, tr.qy, tr.qz))
-                nq = float(np.linalg.norm(q))
-                wxyz[i] = q / nq if nq > 0 else (1, 0, 0, 0)
-            else:
-                pos[i] = (tm.x, tm.y, tm.z)
-                wxyz[i] = st.euler_to_quat(tm.phi, tm.theta, tm.psi)
+            tm = v.telemetry
+            pos[i], wxyz[i] = self._pose(v)
             if tm is not None:
                 gpos[i] = (tm.x, tm.y, tm.z)
                 gwxyz[i] = st.euler_to_quat(tm.phi, tm.theta, tm.psi)
@@ -304,18 +361,25 @@ class ArenaScene:
             if self.show_ghosts:
                 self._ghost.batched_positions = gpos
                 self._ghost.batched_wxyzs = gwxyz
-        if not trails and not rebuilt:
+        if rebuilt or lost_changed:
+            self._sync_labels(ids, lost)
+        if not trails and not rebuilt and not lost_changed:
             return
         # labels and trails at the slower rate: 50 label moves are the costliest part of a frame
         # (one message each; batched meshes need one message for the whole fleet)
+        self._place_labels(fleet, ids + lost, pos)
+        self._update_trails(fleet, ids, now)
+
+    def _place_labels(self, fleet: st.FleetState, vids: list[str], pos: np.ndarray) -> None:
+        """Move each label above its vehicle; ``pos`` holds the first len(pos) of ``vids``."""
         lift = np.array([0.0, 0.0, 0.25 * DRAW_SCALE], dtype=np.float32)
-        for i, vid in enumerate(ids):
-            p = pos[i] + lift
+        for i, vid in enumerate(vids):
+            at = pos[i] if i < len(pos) else np.array(fleet.vehicles[vid].position(), np.float32)
+            p = at + lift
             old = self._label_pos.get(vid)
             if old is None or float(np.abs(p - old).max()) > 0.01:
                 self._labels[vid].position = p
                 self._label_pos[vid] = p
-        self._update_trails(fleet, ids, now)
 
     def _update_trails(self, fleet: st.FleetState, ids: list[str], now: float) -> None:
         versions = tuple(fleet.vehicles[vid].trail.version for vid in ids)
@@ -339,6 +403,11 @@ class ArenaScene:
             P[k : k + m] = p[:m]
             C[k : k + m] = c[:m]
             k += m
+        if not cap:  # no live vehicle: no trail node
+            if self._trail is not None:
+                self._trail.remove()
+                self._trail = None
+            return
         if k < cap:
             P[k:] = P[k - 1, 1] if k else (0.0, 0.0, -1.0)
             C[k:] = C[k - 1] if k else 0

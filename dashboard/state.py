@@ -13,6 +13,16 @@ panels.py) only reads it.
   own injections are logged when sent and arrive again on the fault keys).
 - :class:`FleetState`: one :class:`VehicleState` per vehicle, the fleet-panel rows, and the
   emergency-banner condition.
+
+A vehicle whose liveliness token goes away (its process was killed, or the ``kill`` fault powered it
+off) is *lost*: it cannot be flying under anyone's control, so its last telemetry must not go on
+being shown as if it were. Its phase reads ``lost`` (violet, :data:`LOST_COLOR`), it keeps its row
+and a translucent marker at its last known position (where an operator would go and look for it),
+its trail is dropped, and the banner names it for as long as it is gone. The token is the
+authority: stale telemetry still in flight does not revive a lost vehicle, and a vehicle whose
+telemetry merely stops (a data-link cut) is *stale*, not lost. When its token comes back (a
+restarted process, a cleared ``kill`` fault) it starts afresh: the previous life's telemetry and
+truth are dropped, so a restarted clock or sequence number is taken as it comes.
 """
 
 from __future__ import annotations
@@ -44,6 +54,8 @@ PHASE_COLOR_NAMES = {
 }
 UNKNOWN_COLOR = (200, 0, 200)  # magenta: a phase this dashboard does not know
 STALE_COLOR = (255, 170, 0)  # orange: used in the panel for a vehicle whose telemetry has stopped
+LOST = "lost"  # the phase shown for a vehicle whose liveliness token is gone
+LOST_COLOR = (90, 20, 140)  # violet: lost (no phase colour, the orange of stale, or the magenta)
 
 # phases that raise the banner: the vehicle is no longer under offboard control and is in the air
 # or falling. "idle" (landed, motors off) is shown grey but is not an emergency in progress.
@@ -53,10 +65,14 @@ STALE_AFTER = 1.0  # s without telemetry before a vehicle is flagged stale
 
 
 def phase_color(phase: str) -> tuple[int, int, int]:
+    if phase == LOST:
+        return LOST_COLOR
     return PHASE_COLORS.get(phase, UNKNOWN_COLOR)
 
 
 def phase_color_name(phase: str) -> str:
+    if phase == LOST:
+        return LOST
     return PHASE_COLOR_NAMES.get(phase, "magenta")
 
 
@@ -302,9 +318,23 @@ class VehicleState:
     _trans_keys: set = field(default_factory=set)
     phase_changed_at: float = -math.inf
     last_emergency_at: float = -math.inf  # loop time of the last telemetry in an emergency phase
+    token: bool | None = None  # liveliness: True alive, False gone, None not heard of
+    lost_at: float = -math.inf  # loop time its token went away
+    lives: int = 1  # 1 + how often it came back after being lost
+
+    @property
+    def lost(self) -> bool:
+        return self.token is False
 
     @property
     def phase(self) -> str:
+        if self.lost:
+            return LOST
+        return self.telemetry.phase if self.telemetry is not None else "unknown"
+
+    @property
+    def last_phase(self) -> str:
+        """The phase of its last telemetry, lost or not."""
         return self.telemetry.phase if self.telemetry is not None else "unknown"
 
     def stale(self, now: float) -> bool:
@@ -337,7 +367,8 @@ class FleetState:
         self.plot_horizon = plot_horizon
         self.log = EventLog()
         self.rejected = 0  # payloads that failed to decode or validate
-        self.version = 0  # bumped when a vehicle appears
+        self.version = 0  # bumped when a vehicle appears, is lost or comes back
+        self._tokens: dict[str, bool] = {}  # liveliness of vehicles not heard from otherwise yet
 
     def vehicle(self, vid: str) -> VehicleState:
         v = self.vehicles.get(vid)
@@ -346,9 +377,36 @@ class FleetState:
                 vid,
                 trail=Trail(self.trail_horizon),
                 plot=PlotBuffer(self.plot_horizon),
+                token=self._tokens.pop(vid, None),
             )
             self.vehicles[vid] = v
             self.version += 1
+        return v
+
+    def on_alive(self, vid: str, present: bool, now: float) -> VehicleState | None:
+        """A vehicle's liveliness token appeared (``present``) or went away.
+
+        Going away makes the vehicle lost (module docstring). Coming back after that is a new
+        life: the old telemetry and truth are dropped, so the vehicle shows no phase or pose until
+        its new telemetry arrives. A token of a vehicle never heard from is remembered, not shown:
+        a row needs telemetry or truth to say anything.
+        """
+        v = self.vehicles.get(vid)
+        if v is None:
+            self._tokens[vid] = present
+            return None
+        if present and v.lost:
+            v.telemetry = v.truth = None
+            v.t_telemetry = v.t_truth = now  # stale from now on if no telemetry follows
+            v.trail.clear()
+            v.phase_changed_at = now
+            v.lives += 1
+            self.version += 1
+        elif not present and not v.lost:
+            v.lost_at = v.phase_changed_at = now
+            v.trail.clear()
+            self.version += 1
+        v.token = present
         return v
 
     def ids(self) -> list[str]:
@@ -383,7 +441,7 @@ class FleetState:
             roll_est=math.degrees(tel.phi),
             pitch_est=math.degrees(tel.theta),
         )
-        if v.truth is None or now - v.t_truth > 0.5:
+        if not v.lost and (v.truth is None or now - v.t_truth > 0.5):
             v.trail.push(now, (tel.x, tel.y, tel.z), tel.phase)  # no truth: trail the estimate
         return v
 
@@ -399,7 +457,8 @@ class FleetState:
             roll_truth=math.degrees(phi),
             pitch_truth=math.degrees(theta),
         )
-        v.trail.push(now, (truth.x, truth.y, truth.z), v.phase)
+        if not v.lost:
+            v.trail.push(now, (truth.x, truth.y, truth.z), v.phase)
         return v
 
     def row(self, vid: str, now: float) -> dict:
@@ -422,10 +481,33 @@ class FleetState:
             reason="" if tm is None else tm.reason,
             telemetry_age=now - v.t_telemetry,
             phase_since=v.phase_changed_at,  # the loop's clock (time.monotonic()) at the change
+            lost=v.lost,
+            lost_for=now - v.lost_at if v.lost else math.nan,
+            last_phase=v.last_phase,
         )
 
     def rows(self, now: float) -> list[dict]:
         return [self.row(vid, now) for vid in self.ids()]
+
+    def lost(self) -> list[str]:
+        """IDs of vehicles whose liveliness token is gone."""
+        return [vid for vid in self.ids() if self.vehicles[vid].lost]
+
+    def lost_banner(self, now: float) -> str | None:
+        """The banner text for lost vehicles (with how long, and what they were doing), or None."""
+        lost = self.lost()
+        if not lost:
+            return None
+        parts = []
+        for vid in lost:
+            v = self.vehicles[vid]
+            pos = v.position()
+            where = "" if pos is None else f" at {pos[2]:.1f} m"
+            parts.append(
+                f"{vid} gone {fmt_age(now - v.lost_at)} (last {v.last_phase.replace('_', ' ')}"
+                f"{where})"
+            )
+        return "VEHICLE LOST — " + "; ".join(parts)
 
     def emergencies(self) -> list[str]:
         """IDs of vehicles whose last known phase is an emergency phase."""

@@ -1,31 +1,49 @@
-"""End to end in headless Chromium: the real live fleet on loopback, `arena dashboard`, a click.
+"""End to end in headless Chromium: the real live fleet on loopback, `arena dashboard`, clicks.
 
-`arena up --vehicles 2 --port P --no-dashboard` starts router, mocap, offboard and two vehicle
-processes; `arena dashboard --connect tcp/127.0.0.1:P --port Q` serves the page; Playwright drives
-Debian's chromium. The test clicks "Occlude" for v01 in the page, checks in v01's own telemetry (a
-Zenoh subscriber of the test) that the vehicle enters the emergency hover, checks that the page's
-fleet row for v01 turns red within 1 s of that telemetry, clears the fault from the page and checks
-that v01 returns to offboard (blue). Screenshot: test-artifacts/dashboard.png.
+Router, mocap, the ground station (hover mission) and two vehicle processes, each an `arena`
+process of its own on a free loopback port, as `arena up --vehicles 2 --mission hover` starts
+them; `arena dashboard --connect ... --port Q` serves the page; Playwright drives Debian's
+chromium. The test
 
-If the live fleet is not installed in this checkout (no vehicle.process / arena.launcher), a small
-fake fleet (a router thread plus a publisher that reacts to occlusions) stands in.
+1. selects v02 by clicking it in the 3D scene (viser's on_click with the instance index),
+2. kills v02 from the page: its liveliness token goes (seen by the test's own liveliness
+   subscriber) and the page's fleet row and banner say it is lost, not its last phase,
+3. clicks "Occlude" for v01: v01's own telemetry (the test's Zenoh subscriber) shows it in the
+   emergency hover, and the dashboard's state for it turns red within 1 s of the vehicle's entry,
+4. saves the screenshot (test-artifacts/dashboard.png, copied to docs/dashboard.png),
+5. clears the fault from the page: v01 is back under offboard control and its row blue.
+
+Waiting. Nothing here sleeps for a fixed time or retries: every step waits for the condition it
+needs (a phase in telemetry, a steady hover in truth, an attribute the dashboard writes into the
+DOM, a liveliness change), checked in the page on every DOM mutation. Their deadlines
+are generous (tens of seconds) because they only bound a hang: on a loaded 2-core machine a
+starved vehicle process, the software-rendered WebGL page and the test all share two cores.
+
+The one timing claim, "turns red within 1 s", is measured on clocks that load does not distort,
+not in the browser. Its start is v01's own transition into the emergency hover (the firmware's
+transition log, in the vehicle's clock), mapped to the machine-wide CLOCK_MONOTONIC by the least
+(receive time - vehicle time) over v01's telemetry after the entry, received in a Zenoh callback
+(an upper bound of the vehicle's clock offset, so the entry is if anything placed late by a few ms;
+a step the vehicle ran late is placed early by up to its 20 ms re-anchoring limit, which only adds
+to the measured delay). Its end is the dashboard's own record of the change, ``data-since`` of the
+red row: the render loop's time.monotonic() when it drained that telemetry and, in the same frame,
+sent the row to the browser. When the browser then paints the row is up to Chromium's share of the
+CPU (seconds, under load) and is reported, not asserted. Because the fault holds until cleared, a
+fleet stumble (a starved vehicle's command timeout) cannot end the emergency early: the entry taken
+is the last one into the emergency hover before the red row's time.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import os
 import shutil
-import signal
-import socket
-import subprocess
-import sys
-import threading
 import time
+from collections import deque
 from pathlib import Path
 
-import pytest
+from playwright import sync_api as playwright_api
+
+from tests.live_helpers import LiveArena, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"
@@ -38,231 +56,115 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--disable-quic",
 ]
-
-playwright_api = pytest.importorskip("playwright.sync_api")
-pytestmark = pytest.mark.skipif(
-    not os.path.exists(CHROMIUM), reason=f"{CHROMIUM} missing (apt-get install -y chromium)"
-)
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_port(port: int, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
-                return True
-        except OSError:
-            time.sleep(0.1)
-    return False
-
-
-def have_live_fleet() -> bool:
-    try:
-        return all(
-            importlib.util.find_spec(m) is not None
-            for m in ("arena.launcher", "arena.commands", "vehicle.process", "mocap.service")
-        )
-    except (ImportError, ValueError):
-        return False
-
-
-class Procs:
-    """Child processes, each in its own process group; stop() ends every one of them."""
-
-    def __init__(self, logdir: Path):
-        self.logdir = logdir
-        self.procs: list[tuple[str, subprocess.Popen, object]] = []
-
-    def start(self, name: str, *args: str) -> subprocess.Popen:
-        log = open(self.logdir / f"{name}.log", "wb")
-        p = subprocess.Popen(
-            [sys.executable, "-m", "arena.cli", *args],
-            cwd=ROOT,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-        self.procs.append((name, p, log))
-        return p
-
-    def log(self, name: str) -> str:
-        try:
-            return (self.logdir / f"{name}.log").read_text(errors="replace")[-3000:]
-        except OSError:
-            return ""
-
-    def stop(self) -> None:
-        for _, p, _ in reversed(self.procs):
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-        for _, p, log in reversed(self.procs):
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(timeout=5)
-            log.close()
-        self.procs.clear()
-
-
-class FakeFleet:
-    """Stand-in when the live fleet is absent: a router thread and two vehicles that go into the
-    emergency hover while occluded (by the same fault API), published at 50 Hz."""
-
-    def __init__(self, port: int, ids=("v01", "v02")):
-        from channels import session as zs
-
-        self._router_thread, self._router_stop = zs.start_router_thread(f"tcp/127.0.0.1:{port}")
-        self.session = zs.open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
-        self.ids = ids
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        from arena import faults
-        from channels import keys
-        from channels import messages as msg
-
-        board = faults.FaultBoard(self.session, "fma", serve=True, fetch=False)
-        pubs = {
-            v: (
-                self.session.declare_publisher(keys.telemetry("fma", v)),
-                self.session.declare_publisher(keys.truth("fma", v)),
-            )
-            for v in self.ids
-        }
-        t0, k = time.monotonic(), 0
-        while not self._stop.wait(0.02):
-            board.poll()
-            t = time.monotonic() - t0
-            for i, (v, (pt, pr)) in enumerate(pubs.items()):
-                occluded = board.table.any("occlude", v)
-                phase = "emergency_hover" if occluded else "offboard"
-                a = 0.5 * t + 2 * i
-                x, y, z = -3 + 0.6 * math.cos(a), -3 + 2 * i + 0.6 * math.sin(a), 1.0
-                pt.put(
-                    msg.encode(
-                        msg.Telemetry(
-                            seq=k,
-                            id=v,
-                            t=t,
-                            phase=phase,
-                            reason="mocap_lost" if occluded else "none",
-                            x=x,
-                            y=y,
-                            z=z,
-                            vx=0.3,
-                            vy=0.0,
-                            vz=0.0,
-                            phi=0.0,
-                            theta=0.0,
-                            psi=0.0,
-                            cmd_age=0.01,
-                            update_age=0.05,
-                            mocap_ok=not occluded,
-                            rejected_cmd=0,
-                            rejected_update=0,
-                            rejected_decode=0,
-                            stale_cmd=0,
-                            steps=k,
-                            late_steps=0,
-                        )
-                    )
-                )
-                pr.put(
-                    msg.encode(
-                        msg.Truth(seq=k, t=t, x=x, y=y, z=z, qw=1.0, qx=0.0, qy=0.0, qz=0.0, vx=0.3)
-                    )
-                )
-            k += 1
-        board.close()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=5)
-        self.session.close()
-        self._router_stop.set()
-        self._router_thread.join(timeout=5)
+VIEWPORT = {"width": 1440, "height": 900}
+DEADLINE = 60.0  # s: the longest any one condition may take before the test gives up (a hang)
 
 
 class Watcher:
-    """The test's own view of the vehicles' telemetry (not the dashboard's)."""
+    """The test's own view of the fleet (not the dashboard's): telemetry with its receive times,
+    the batched truth, and the vehicles' liveliness tokens."""
 
-    def __init__(self, port: int):
+    def __init__(self, endpoint: str):
         import zenoh
 
         from channels import keys
         from channels import session as zs
 
-        self.session = zs.open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+        self.session = zs.open_session("client", connect=[endpoint])
+        self._inbox: deque[tuple[float, bytes]] = deque()
+        # a callback, so each telemetry sample is stamped when Zenoh hands it over, whatever the
+        # test's main thread is doing
         self.sub = self.session.declare_subscriber(
-            keys.vehicle("fma", "*", "telemetry"), zenoh.handlers.RingChannel(4096)
+            keys.telemetry("fma", "*"),
+            lambda s: self._inbox.append((time.monotonic(), s.payload.to_bytes())),
         )
         self.truth_sub = self.session.declare_subscriber(
-            keys.vehicle("fma", "*", "truth"), zenoh.handlers.RingChannel(256)
+            keys.batch("fma", "*", "truth"), zenoh.handlers.RingChannel(256)
         )
-        self.truth: dict[str, tuple[float, float, float]] = {}
-        self.phase: dict[str, str] = {}
-        self.since: dict[str, float] = {}  # monotonic time the current phase was first seen
-        self.history: dict[
-            str, list
-        ] = {}  # id -> [(rx monotonic, phase, reason, seq, vehicle t, rx wall)]
+        self.alive_sub = self.session.liveliness().declare_subscriber(
+            keys.alive("fma", "vehicle", "*"), zenoh.handlers.FifoChannel(256), history=True
+        )
+        self.alive: set[str] = set()
+        self.tel: dict = {}  # id -> last Telemetry
+        self.since: dict[str, float] = {}  # id -> receive time of the first sample in its phase
+        self.clock: dict[str, deque] = {}  # id -> (receive monotonic, vehicle t)
+        self.transitions: dict[str, dict] = {}  # id -> {(t, src, dst, reason): Transition}
+        self.moving_at: dict[str, float] = {}  # id -> last receive time it was not hovering still
+        self.pos: dict[str, tuple[float, float, float]] = {}
 
     def poll(self) -> None:
+        import zenoh
+
         from channels import keys
         from channels import messages as msg
 
-        while (s := self.truth_sub.try_recv()) is not None:
+        while self._inbox:
+            rx, payload = self._inbox.popleft()
             try:
-                vid, _ = keys.parse(s.key_expr)
-                t = msg.decode(s.payload.to_bytes(), msg.Truth)
-            except (ValueError, msg.RejectedMessage):
-                continue
-            self.truth[vid] = (t.x, t.y, t.z)
-
-        while (s := self.sub.try_recv()) is not None:
-            try:
-                t = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+                t = msg.decode(payload, msg.Telemetry)
             except msg.RejectedMessage:
                 continue
-            if self.phase.get(t.id) != t.phase:
-                self.phase[t.id] = t.phase
-                self.since[t.id] = time.monotonic()
-                h = self.history.setdefault(t.id, [])
-                h.append((self.since[t.id], t.phase, t.reason, t.seq, t.t, time.time()))
-                del h[:-20]
+            old = self.tel.get(t.id)
+            if old is None or old.phase != t.phase:
+                self.since[t.id] = rx
+            self.tel[t.id] = t
+            self.clock.setdefault(t.id, deque(maxlen=3000)).append((rx, t.t))
+            log = self.transitions.setdefault(t.id, {})
+            for tr in t.transitions:
+                log[(tr.t, tr.src, tr.dst, tr.reason)] = tr
+        now = time.monotonic()
+        while (s := self.truth_sub.try_recv()) is not None:
+            try:
+                b = msg.decode(s.payload.to_bytes(), msg.TruthBatch)
+            except msg.RejectedMessage:
+                continue
+            for vid, (x, y, z, _, _, _, _, vx, vy, vz) in zip(b.ids, b.rows, strict=True):
+                self.pos[vid] = (x, y, z)
+                if z < 0.5 or math.sqrt(vx * vx + vy * vy + vz * vz) > 0.05:
+                    self.moving_at[vid] = now
+        while (s := self.alive_sub.try_recv()) is not None:
+            try:
+                _, vid = keys.parse_alive(s.key_expr, "fma")
+            except ValueError:
+                continue
+            if s.kind == zenoh.SampleKind.DELETE:
+                self.alive.discard(vid)
+            else:
+                self.alive.add(vid)
 
     def steady(self, vid: str, phase: str, for_s: float) -> bool:
-        return self.phase.get(vid) == phase and time.monotonic() - self.since[vid] >= for_s
+        t = self.tel.get(vid)
+        return t is not None and t.phase == phase and time.monotonic() - self.since[vid] >= for_s
 
-    def wait(self, cond, timeout: float, step: float = 0.01) -> bool:
+    def hovering(self, vid: str, for_s: float = 1.0) -> bool:
+        """Truth says ``vid`` has held still in the air for ``for_s`` s (a fixed click target)."""
+        return vid in self.pos and time.monotonic() - self.moving_at.get(vid, 0.0) >= for_s
+
+    def wait(self, cond, what: str, timeout: float = DEADLINE) -> None:
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
+        while True:
             self.poll()
             if cond():
-                return True
-            time.sleep(step)
-        return False
+                return
+            if time.monotonic() > deadline:
+                seen = {k: (v.phase, v.reason, round(v.z, 2)) for k, v in self.tel.items()}
+                raise AssertionError(f"timed out after {timeout} s: {what}; telemetry {seen}")
+            time.sleep(0.01)
+
+    def to_monotonic(self, vid: str, t_vehicle: float) -> float:
+        """CLOCK_MONOTONIC of the vehicle-clock time ``t_vehicle``: the vehicle's clock offset is
+        at most the least (receive - vehicle time) of its telemetry after ``t_vehicle``."""
+        offs = [rx - t for rx, t in self.clock[vid] if t >= t_vehicle]
+        assert offs, f"no telemetry of {vid} after t={t_vehicle}"
+        return t_vehicle + min(offs)
 
     def close(self) -> None:
-        self.truth_sub.undeclare()
-        self.sub.undeclare()
+        for h in (self.alive_sub, self.truth_sub, self.sub):
+            h.undeclare()
         self.session.close()
 
 
+# ---- the page ---------------------------------------------------------------------------------
 def vehicle_button(page, vid: str, label: str):
     """The per-vehicle fault button ``label`` in the row labelled ``vid``."""
     return page.locator(
@@ -272,53 +174,70 @@ def vehicle_button(page, vid: str, label: str):
     )
 
 
-def row_attr(page, vid: str, attr: str) -> str | None:
-    loc = page.locator(f'tr.arena-vehicle[data-vehicle="{vid}"]')
-    try:
-        return loc.get_attribute(attr, timeout=1000) if loc.count() else None
-    except playwright_api.Error:
-        return None
+def click(page, vid: str, label: str) -> None:
+    b = vehicle_button(page, vid, label)
+    b.scroll_into_view_if_needed(timeout=DEADLINE * 1e3)
+    b.click(timeout=DEADLINE * 1e3)
 
 
-def dismiss_webgl_notice(page) -> None:
-    """Close viser's "Software WebGL rendering detected" notice (headless has no GPU)."""
-    note = page.locator(".mantine-Notification-root", has_text="WebGL")
-    try:
-        if note.count():
-            note.first.locator("button").first.click(timeout=1000)
-    except playwright_api.Error:
-        pass  # it may have closed by itself
+WAIT_JS = """([kind, a, b, ms]) => new Promise(resolve => {
+  const found = () => {
+    if (kind === "selector") {
+      const e = document.querySelector(a);
+      return e ? {...e.dataset} : null;
+    }
+    const e = document.getElementById(a);
+    return e && e.innerText.includes(b) ? {} : null;
+  };
+  let timer = null;
+  const obs = new MutationObserver(() => {
+    const r = found();
+    if (r) { obs.disconnect(); clearTimeout(timer); resolve(r); }
+  });
+  const now = found();
+  if (now) { resolve(now); return; }
+  obs.observe(document.documentElement,
+              {subtree: true, childList: true, attributes: true, characterData: true});
+  timer = setTimeout(() => { obs.disconnect(); resolve(null); }, ms);
+})"""
+
+
+def wait_dom(page, selector: str, what: str) -> dict:
+    """Wait for an element matching ``selector``, checked in the page on every DOM mutation (so a
+    state the page shows only briefly is still seen); its data-* attributes, read in that same
+    check so they belong to the state that matched."""
+    r = page.evaluate(WAIT_JS, ["selector", selector, "", DEADLINE * 1e3])
+    assert r is not None, f"page never showed {what} ({selector}):\n{fleet_text(page)}"
+    return r
+
+
+def wait_text(page, element_id: str, text: str) -> None:
+    """Wait, as :func:`wait_dom`, until element ``element_id`` contains ``text``."""
+    r = page.evaluate(WAIT_JS, ["text", element_id, text, DEADLINE * 1e3])
+    assert r is not None, f"#{element_id} never said {text!r}"
+
+
+def row(vid: str, **attrs: str) -> str:
+    return f'tr.arena-vehicle[data-vehicle="{vid}"]' + "".join(
+        f'[data-{k}="{v}"]' for k, v in attrs.items()
+    )
 
 
 def fleet_text(page) -> str:
     try:
-        return page.locator("#arena-fleet").inner_html(timeout=1000)
+        return page.locator("#arena-fleet").inner_html(timeout=5000)
     except playwright_api.Error as exc:
         return f"<no fleet table: {exc}>"
 
 
-def wait_page(page, cond, timeout: float, step: float = 0.02) -> float | None:
-    """Poll ``cond()`` against the page; the monotonic time it first held, or None."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return time.monotonic()
-        time.sleep(step)
-    return None
-
-
-VIEWPORT = {"width": 1440, "height": 900}
-RED_OBSERVER = """() => {
-  window.__arenaRedAt = null;
-  const sel = 'tr.arena-vehicle[data-vehicle="v01"][data-color="red"]';
-  const obs = new MutationObserver(() => {
-    if (window.__arenaRedAt === null && document.querySelector(sel)) {
-      window.__arenaRedAt = Date.now();
-      obs.disconnect();
-    }
-  });
-  obs.observe(document.body, {subtree: true, childList: true, attributes: true});
-}"""
+def dismiss_webgl_notice(page) -> None:
+    """Close viser's "Software WebGL rendering detected" notice (headless has no GPU), if shown."""
+    note = page.locator(".mantine-Notification-root", has_text="WebGL")
+    if note.count():
+        try:
+            note.first.locator("button").first.click(timeout=5000)
+        except playwright_api.Error:
+            pass  # it closed by itself meanwhile
 
 
 def project(p) -> tuple[float, float]:
@@ -339,194 +258,133 @@ def project(p) -> tuple[float, float]:
     return w / 2 + (x / z) / (th * w / h) * w / 2, h / 2 - (y / z) / th * h / 2
 
 
-def click_select(page, watcher: Watcher, vid: str, tries: int = 8) -> bool:
-    """Click vehicle ``vid`` in the 3D scene (at its projected true position); True once the
-    vehicle panel shows it selected."""
-    sel = f'#arena-vehicle-info[data-selected="{vid}"]'
-    for _ in range(tries):
-        watcher.poll()
-        if vid not in watcher.truth:
-            time.sleep(0.1)
-            continue
-        x, y = project(watcher.truth[vid])
-        page.mouse.click(x, y)
-        try:
-            page.wait_for_selector(sel, timeout=1500)
-            return True
-        except playwright_api.TimeoutError:
-            pass
-    return False
-
-
-def occlude_and_clear(page, watcher: Watcher, mark, attempt: int) -> bool:
-    """Occlude v01 from the page, check red, clear from the page, check blue.
-
-    False when the vehicle did not stay in its emergency hover for a second (a fleet stumble);
-    assertion errors for anything the dashboard gets wrong.
-    """
-
-    # v01 flying steadily and shown blue: wait for a calm moment rather than click into a transient
-    def calm() -> bool:
-        watcher.poll()
-        return watcher.steady("v01", "offboard", 1.0) and (
-            row_attr(page, "v01", "data-color") == "blue"
-        )
-
-    assert wait_page(page, calm, 90), (
-        f"v01 not steady/blue: {fleet_text(page)} / {watcher.history.get('v01')}"
+def next_frames(page, n: int = 2) -> None:
+    """Let the page run ``n`` animation frames (every message before now has been drawn)."""
+    page.evaluate(
+        "n => new Promise(r => { const f = k => k ? requestAnimationFrame(() => f(k - 1)) : r();"
+        " f(n); })",
+        n,
     )
-    # record, inside the page, the wall-clock time the v01 row first turns red
-    page.evaluate(RED_OBSERVER)
-    occlude = vehicle_button(page, "v01", "Occlude")
-    occlude.scroll_into_view_if_needed()
-    t_click = time.monotonic()
-    occlude.click()
-    mark(f"attempt {attempt}: clicked Occlude v01")
-
-    # the vehicle itself enters the emergency hover (its own telemetry) ...
-    def changed():
-        for h in watcher.history.get("v01", []):
-            if h[0] >= t_click - 0.05 and h[1] != "offboard":
-                return h
-        return None
-
-    assert watcher.wait(lambda: changed() is not None, timeout=10), (
-        f"v01 did not leave offboard after the click: {watcher.history.get('v01')}"
-    )
-    entry = changed()
-    if entry[1] != "emergency_hover":  # e.g. a starved vehicle landing itself: not our doing
-        mark(f"attempt {attempt}: fleet went {entry[1]} ({entry[2]}) instead of emergency")
-        vehicle_button(page, "v01", "Clear").click()
-        return False
-    t_emergency = entry[0]
-    # ... and the dashboard shows it red within 1 s of that telemetry
-    red = True
-    try:  # polled inside the page, so the measurement adds little of its own
-        page.wait_for_selector(
-            'tr.arena-vehicle[data-vehicle="v01"][data-color="red"]', timeout=3000
-        )
-    except playwright_api.TimeoutError:
-        red = False
-    t_red = time.monotonic()
-    red_wall = page.evaluate("window.__arenaRedAt")
-    if red_wall:  # the DOM change itself, without Playwright's polling delay
-        t_red = min(t_red, entry[0] + (red_wall / 1000.0 - entry[5]))
-    watcher.poll()
-    # how long (vehicle clock) it stayed in the emergency hover
-    left = [h for h in watcher.history.get("v01", []) if h[4] > entry[4] and h[1] != entry[1]]
-    held = left[0][4] - entry[4] if left else math.inf
-    if (not red or t_red - t_emergency >= 1.0) and held < 1.0:
-        # it left the emergency within a second (vehicle time): a fleet stumble, not ours
-        mark(f"attempt {attempt}: fleet left emergency after {held:.3f} s: {left[:4]}")
-        vehicle_button(page, "v01", "Clear").click()
-        return False
-    assert red, f"dashboard never showed v01 red: {fleet_text(page)}"
-    since = float(row_attr(page, "v01", "data-since") or "nan")
-    mark(
-        f"telemetry emergency {t_emergency - t_click:.3f} s after the click; dashboard state "
-        f"{since - t_emergency:+.3f} s later; page red {t_red - t_emergency:+.3f} s later"
-    )
-    assert t_red - t_emergency < 1.0, f"red after {t_red - t_emergency:.2f} s"
-    banner = page.locator("#arena-dashboard-state").get_attribute("data-banner")
-    assert banner in ("emergency", "recent"), banner
-    assert "[dashboard] inject occlude v01" in page.locator("#arena-event-log").inner_text()
-
-    # screenshot with the banner and the fleet panel in view
-    dismiss_webgl_notice(page)
-    page.evaluate("document.getElementById('arena-dashboard-state')?.scrollIntoView()")
-    ARTIFACTS.mkdir(exist_ok=True)
-    page.screenshot(path=str(ARTIFACTS / "dashboard.png"))
-
-    # clear from the page: the vehicle is back under offboard control, row blue
-    clear = vehicle_button(page, "v01", "Clear")
-    clear.scroll_into_view_if_needed()
-    clear.click()
-    mark("clicked Clear v01")
-    assert watcher.wait(lambda: watcher.steady("v01", "offboard", 0.3), timeout=30), (
-        f"v01 did not return to offboard: {watcher.history.get('v01')}"
-    )
-    assert wait_page(page, lambda: row_attr(page, "v01", "data-color") == "blue", 5), fleet_text(
-        page
-    )
-    assert wait_page(
-        page, lambda: "[dashboard] clear" in page.locator("#arena-event-log").inner_text(), 3
-    )
-    mark("v01 offboard again, page blue")
-    page.evaluate("document.getElementById('arena-dashboard-state')?.scrollIntoView()")
-    page.screenshot(path=str(ARTIFACTS / "dashboard-cleared.png"))
-    return True
 
 
-def test_occlude_from_the_page_turns_the_vehicle_red_then_blue(tmp_path):
-    zport, wport = free_port(), free_port()
-    while wport == zport:
+# ---- the test ---------------------------------------------------------------------------------
+def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
+    arena = LiveArena(tmp_path)
+    wport = free_port()
+    while wport == arena.port:
         wport = free_port()
-    procs = Procs(tmp_path)
-    fake = None
     watcher = None
-    live = have_live_fleet()
     t_start = time.monotonic()
 
     def mark(what: str) -> None:
         print(f"[{time.monotonic() - t_start:6.2f} s] {what}", flush=True)
 
     try:
-        if live:
-            procs.start("up", "up", "--vehicles", "2", "--port", str(zport), "--no-dashboard")
-            assert wait_port(zport, 20), "router did not open its port\n" + procs.log("up")
-        else:
-            fake = FakeFleet(zport)
-        procs.start(
-            "dashboard",
-            "dashboard",
-            "--connect",
-            f"tcp/127.0.0.1:{zport}",
-            "--port",
-            str(wport),
+        arena.start_router()
+        arena.start("mocap", "mocap")
+        arena.start("offboard", "offboard", "--mission", "hover")
+        for vid in ("v01", "v02"):
+            arena.start(vid, "vehicle", "--id", vid)
+        arena.start("dashboard", "dashboard", "--port", str(wport))
+        watcher = Watcher(arena.endpoint)
+        watcher.wait(
+            lambda: all(
+                watcher.steady(v, "offboard", 0.5) and watcher.hovering(v) for v in ("v01", "v02")
+            ),
+            "both vehicles hovering under offboard control\n" + arena.logs(),
+            timeout=120,
         )
-        assert wait_port(wport, 30), "dashboard did not serve\n" + procs.log("dashboard")
-        watcher = Watcher(zport)
-        # the fleet flies: both vehicles under offboard control
-        flying = watcher.wait(
-            lambda: all(watcher.steady(v, "offboard", 0.5) for v in ("v01", "v02")), timeout=90
-        )
-        assert flying, f"fleet not flying: {watcher.history}\n{procs.log('up')}"
-        mark(f"fleet flying ({'live' if live else 'fake'})")
+        assert watcher.alive >= {"v01", "v02"}, watcher.alive
+        mark("fleet hovering")
 
         with playwright_api.sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
             try:
                 page = browser.new_page(viewport=VIEWPORT)
-                page.goto(f"http://127.0.0.1:{wport}")
-                page.wait_for_selector('tr.arena-vehicle[data-vehicle="v01"]', timeout=30_000)
-                page.wait_for_selector('tr.arena-vehicle[data-vehicle="v02"]', timeout=30_000)
+                page.set_default_timeout(DEADLINE * 1e3)
+                page.goto(f"http://127.0.0.1:{wport}", timeout=DEADLINE * 1e3)
+                for vid in ("v01", "v02"):
+                    wait_dom(page, row(vid, color="blue"), f"{vid} blue")
                 dismiss_webgl_notice(page)
-                # select v02 by clicking it in the 3D scene (viser on_click, instance index)
-                assert click_select(page, watcher, "v02"), "clicking v02 did not select it"
-                mark("selected v02 by a click in the scene")
-                dur = page.get_by_label("Duration (s)")
-                dur.fill("30")  # hold the occlusion until we clear it
-                dur.press("Tab")
                 mark("page shows the fleet")
-                # On a loaded 2-core machine the live fleet itself can stumble (a starved vehicle
-                # process catches up in a burst and passes through emergency in milliseconds);
-                # such an attempt proves nothing about the dashboard, so it is retried.
-                for attempt in range(4):
-                    if occlude_and_clear(page, watcher, mark, attempt):
-                        break
-                else:
-                    pytest.fail(f"the fleet never held an emergency: {watcher.history.get('v01')}")
+
+                # 1. select v02 by clicking it in the scene: it hovers still, the page has drawn it
+                next_frames(page)
+                watcher.poll()
+                page.mouse.click(*project(watcher.pos["v02"]))
+                wait_dom(page, '#arena-vehicle-info[data-selected="v02"]', "v02 selected")
+                mark("selected v02 by a click in the scene")
+
+                # 2. kill v02: its token goes, and the page says it is lost
+                click(page, "v02", "Kill")
+                watcher.wait(lambda: "v02" not in watcher.alive, "v02's liveliness token gone")
+                lost = wait_dom(page, row("v02", phase="lost", lost="1"), "v02 lost")
+                assert lost["color"] == "lost", lost
+                state = wait_dom(page, '#arena-dashboard-state[data-banner="lost"]', "lost banner")
+                assert state["lost"] == "1", state
+                wait_text(page, "arena-dashboard-state", "v02 gone")
+                wait_text(page, "arena-vehicle-info", "LOST: liveliness token gone")
+                wait_text(page, "arena-event-log", "[dashboard] inject kill v02")
+                assert "v01" in watcher.alive  # the other vehicle flies on
+                mark("killed v02: the page shows it lost")
+
+                # 3. occlude v01 until cleared (duration 0), once the dashboard has the setting
+                dur = page.get_by_label("Duration (s)")
+                dur.fill("0")
+                dur.press("Tab")
+                wait_dom(page, '#arena-active-faults[data-duration="0"]', "duration 0 taken")
+                watcher.wait(lambda: watcher.steady("v01", "offboard", 1.0), "v01 steady")
+                t_click_vehicle = watcher.tel["v01"].t
+                click(page, "v01", "Occlude")
+                mark("clicked Occlude v01")
+                watcher.wait(
+                    lambda: (
+                        (t := watcher.tel["v01"]).phase == "emergency_hover"
+                        and not t.mocap_ok
+                        and t.t > t_click_vehicle
+                    ),
+                    "v01 in the emergency hover without mocap after the click",
+                )
+                red = wait_dom(page, row("v01", color="red"), "v01 red")
+                t_page = time.monotonic()
+                # 4. the screenshot while it is red, banner and fleet panel in view
+                dismiss_webgl_notice(page)
+                page.evaluate("document.getElementById('arena-dashboard-state')?.scrollIntoView()")
+                ARTIFACTS.mkdir(exist_ok=True)
+                page.screenshot(path=str(ARTIFACTS / "dashboard.png"))
+                t_red = float(red["since"])  # the dashboard's own clock: when it turned red
+                watcher.wait(
+                    lambda: watcher.clock["v01"][-1][1] > t_click_vehicle + 1.0, "more telemetry"
+                )
+                entries = [
+                    watcher.to_monotonic("v01", tr.t)
+                    for tr in watcher.transitions["v01"].values()
+                    if tr.dst == "emergency_hover" and tr.t > t_click_vehicle
+                ]
+                entries = [t for t in entries if t <= t_red + 0.05]
+                assert entries, f"no entry into the emergency hover: {watcher.transitions['v01']}"
+                delay = t_red - max(entries)
+                mark(
+                    f"v01 emergency: dashboard red {delay * 1e3:.0f} ms after the vehicle's entry;"
+                    f" the page painted it {t_page - t_red:.2f} s after that"
+                )
+                assert delay < 1.0, f"the dashboard turned v01 red {delay:.3f} s after its entry"
+                wait_dom(page, '#arena-dashboard-state[data-banner="emergency"]', "red banner")
+                wait_text(page, "arena-event-log", "[dashboard] inject occlude v01")
+
+                # 5. clear from the page: v01 back under offboard control, row blue
+                click(page, "v01", "Clear")
+                mark("clicked Clear v01")
+                watcher.wait(lambda: watcher.steady("v01", "offboard", 0.3), "v01 offboard")
+                wait_dom(page, row("v01", color="blue"), "v01 blue again")
+                wait_text(page, "arena-event-log", "[dashboard] clear v01")
+                mark("v01 offboard again, page blue")
+                page.screenshot(path=str(ARTIFACTS / "dashboard-cleared.png"))
             finally:
                 browser.close()
         assert (ARTIFACTS / "dashboard.png").stat().st_size > 10_000
-        docs = ROOT / "docs"
-        if live and docs.is_dir() is False:
-            docs.mkdir(exist_ok=True)
-        if live:
-            shutil.copyfile(ARTIFACTS / "dashboard.png", docs / "dashboard.png")
+        shutil.copyfile(ARTIFACTS / "dashboard.png", ROOT / "docs" / "dashboard.png")
     finally:
         if watcher is not None:
             watcher.close()
-        procs.stop()
-        if fake is not None:
-            fake.stop()
+        arena.close()

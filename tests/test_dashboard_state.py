@@ -237,3 +237,125 @@ def test_recent_emergency_holds_an_amber_banner():
     assert fleet.recent_emergencies(16.0) == []
     b = panels.banner_html(None, 1, 0, fleet.recent_emergencies(12.0))
     assert 'data-banner="recent"' in b and "v01" in b
+
+
+def flying_pair() -> st.FleetState:
+    """v01 and v02 flying under offboard control, both with liveliness tokens."""
+    fleet = st.FleetState()
+    for k, vid in enumerate(("v01", "v02")):
+        fleet.on_alive(vid, True, now=0.0)
+        for j in range(5):
+            fleet.on_telemetry(tel(vid, "offboard", seq=j, t=0.1 * j, x=k), now=0.1 * j)
+            fleet.on_truth(vid, truth(seq=j, x=k + 0.01 * j, z=1.5), now=0.1 * j)
+    return fleet
+
+
+def test_a_vehicle_whose_token_goes_is_lost_not_frozen():
+    fleet = flying_pair()
+    v = fleet.vehicles["v02"]
+    assert not v.lost and len(v.trail) > 1
+    fleet.on_alive("v02", False, now=1.0)  # killed: its liveliness token is gone
+    assert v.lost and fleet.lost() == ["v02"]
+    r = fleet.row("v02", 3.5)
+    assert r["phase"] == "lost" and r["color"] == "lost" and r["lost"]
+    assert r["lost_for"] == pytest.approx(2.5) and r["last_phase"] == "offboard"
+    assert ("v02", "lost") in fleet.phases()  # a change of phase: the panels refresh at once
+    assert len(v.trail) == 0  # no frozen trail
+    assert v.position() == pytest.approx((1.04, 0.0, 1.5))  # where it was last: the marker
+    assert fleet.emergencies() == [] and fleet.banner(3.5) is None
+    text = fleet.lost_banner(3.5)
+    assert text.startswith("VEHICLE LOST") and "v02 gone 2.5 s" in text
+    assert "last offboard at 1.5 m" in text
+    # stale telemetry and truth still in flight do not bring it back or grow a trail
+    fleet.on_telemetry(tel("v02", "offboard", seq=9, t=1.0), now=1.1)
+    fleet.on_truth("v02", truth(seq=9), now=1.1)
+    assert v.lost and fleet.row("v02", 1.2)["phase"] == "lost" and len(v.trail) == 0
+    # the other vehicle is untouched
+    assert fleet.row("v01", 1.2)["phase"] == "offboard" and not fleet.row("v01", 1.2)["lost"]
+
+    h = panels.fleet_html(fleet.rows(3.5))
+    row = h[h.index('data-vehicle="v02"') :].split("</tr>")[0]
+    assert 'data-phase="lost" data-color="lost"' in row and 'data-lost="1"' in row
+    assert "LOST 2.5 s (was offboard)" in row and ">offboard<" not in row
+    assert st.phase_color("lost") == st.LOST_COLOR and panels._hex(st.LOST_COLOR) in row
+    b = panels.banner_html(None, 2, 0, None, text, 1)
+    assert 'data-banner="lost"' in b and 'data-lost="1"' in b and "v02 gone" in b
+    both = panels.banner_html("EMERGENCY — v01: emergency hover", 2, 1, None, text, 1)
+    assert 'data-banner="emergency"' in both and "VEHICLE LOST" in both
+
+
+def test_a_lost_vehicle_comes_back_afresh_when_its_token_does():
+    fleet = flying_pair()
+    v = fleet.vehicles["v02"]
+    fleet.on_alive("v02", False, now=1.0)
+    fleet.on_alive("v02", True, now=5.0)  # powered on again (a cleared kill, a restart)
+    assert not v.lost and v.lives == 2 and fleet.lost() == []
+    assert v.telemetry is None and v.position() is None  # nothing to draw until it reports
+    assert fleet.row("v02", 5.1)["phase"] == "unknown" and not fleet.row("v02", 5.1)["stale"]
+    assert fleet.row("v02", 6.5)["stale"]  # and flagged if its telemetry does not follow
+    # its new life's telemetry is taken even with a restarted sequence number and clock
+    fleet.on_telemetry(tel("v02", "idle", seq=0, t=0.0, z=0.0, reason="calibrating"), now=6.6)
+    r = fleet.row("v02", 6.6)
+    assert r["phase"] == "idle" and r["color"] == "grey" and not r["lost"] and not r["stale"]
+    fleet.on_truth("v02", truth(seq=0, z=0.0), now=6.6)
+    fleet.on_truth("v02", truth(seq=1, z=0.1), now=6.7)
+    assert len(v.trail) == 2 and fleet.lost_banner(6.7) is None
+
+
+def test_stopped_telemetry_with_a_live_token_is_stale_not_lost():
+    fleet = flying_pair()  # e.g. a data-link cut: the vehicle flies on, its telemetry stops
+    r = fleet.row("v01", 5.0)
+    assert r["stale"] and not r["lost"] and r["phase"] == "offboard"
+    assert "(no telemetry)" in panels.fleet_html([r])
+
+
+def test_liveliness_before_telemetry_is_remembered():
+    fleet = st.FleetState()
+    fleet.on_alive("v03", True, now=0.0)
+    fleet.on_alive("v04", True, now=0.0)
+    fleet.on_alive("v04", False, now=0.5)
+    assert fleet.ids() == []  # a token alone draws nothing
+    fleet.on_telemetry(tel("v03", "offboard"), now=1.0)
+    fleet.on_telemetry(tel("v04", "offboard"), now=1.0)  # late in flight: v04 is already gone
+    assert fleet.vehicles["v03"].token is True and not fleet.vehicles["v03"].lost
+    assert fleet.vehicles["v04"].lost and fleet.row("v04", 1.0)["phase"] == "lost"
+
+
+def test_scene_draws_a_lost_vehicle_as_a_labelled_marker_and_back():
+    """The real viser scene (no browser): a lost vehicle leaves the live mesh and its trail for the
+    translucent marker, labelled "<id> LOST"; it returns to the live mesh when it reports again."""
+    import viser
+
+    from dashboard.scene import ArenaScene
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        scene = ArenaScene(server)
+        fleet = flying_pair()
+        scene.update(fleet, 0.5)
+        assert scene.ids == ["v01", "v02"] and scene.lost_ids == []
+        assert len(scene._body.batched_positions) == 2 and scene._lost is None
+        fleet.on_alive("v02", False, now=1.0)
+        scene.update(fleet, 1.0, trails=False)  # at once, not at the next trail tick
+        assert scene.ids == ["v01"] and scene.lost_ids == ["v02"]
+        assert len(scene._body.batched_positions) == 1
+        assert np.allclose(scene._lost.batched_positions, [[1.04, 0.0, 1.5]], atol=1e-5)
+        assert tuple(scene._lost.batched_colors[0]) == st.LOST_COLOR
+        assert scene._labels["v02"].text == "v02 LOST" and scene._labels["v01"].text == "v01"
+        trail_pts = np.asarray(scene._trail.points)
+        assert not np.any(np.isclose(trail_pts[..., 0], 1.04))  # v02's trail is gone
+        fleet.on_alive("v01", False, now=1.2)  # every vehicle lost: no live mesh, no trail
+        scene.update(fleet, 1.2)
+        assert scene.ids == [] and scene._body is None and scene._trail is None
+        assert scene.lost_ids == ["v01", "v02"]
+        fleet.on_alive("v02", True, now=2.0)
+        scene.update(fleet, 2.0)
+        assert scene.lost_ids == ["v01"] and "v02" not in scene._labels  # nothing to draw yet
+        fleet.on_telemetry(tel("v02", "idle", seq=0, t=0.0, z=0.0), now=2.1)
+        fleet.on_truth("v02", truth(seq=0, x=2.0, z=0.0), now=2.1)
+        scene.update(fleet, 2.1)
+        assert scene.ids == ["v02"] and scene._labels["v02"].text == "v02"
+        assert np.allclose(scene._body.batched_positions, [[2.0, 0.0, 0.0]])
+        assert tuple(scene._body.batched_colors[0]) == st.phase_color("idle")
+    finally:
+        server.stop()
