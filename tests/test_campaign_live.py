@@ -32,7 +32,19 @@ duration = 5.0
 lead_time = 0.5
 height = 1.5
 
+# not the ideal vehicle: Hummingbird drag, motor lag, gyro noise and a residual gyro bias drawn
+# per trial (campaigns/paper_fig5.toml's values), flown by the live vehicle processes with the
+# simulator's own per-trial draws. Thrust-factor errors and the hub height are left out: the
+# simulator's prepared steady flight (arena.sim.prepare) does not trim for them, so its trials
+# start with a transient the live run-up does not have (vz up to 1.2 cm/s at the onset), which
+# is a difference of the simulator's start, not of the transport (README "Live campaigns").
 [vehicle]
+gyro_bias_sigma = 0.005236
+rotor_drag = 0.4467
+frame_drag_xy = 0.01
+frame_drag_z = 0.02
+motor_tau = 0.005
+gyro_noise = 0.0008727
 mocap_pos_noise = 0.0001
 mocap_att_noise_deg = 0.1
 
@@ -168,6 +180,11 @@ def test_live_campaign_end_to_end_agrees_with_the_simulator(tmp_path, capsys, mo
     assert [(r["case"], r["trial"], r["seed"]) for r in live_rows] == [
         (r["case"], r["trial"], r["seed"]) for r in sim_rows
     ]
+    # each live trial flew its simulator twin's drawn errors (non-zero: a non-ideal model)
+    drawn = ("gyro_bias_p", "gyro_bias_q", "gyro_bias_r", "gamma_1", "gamma_2", "gamma_3")
+    for a, b in zip(sim_rows, live_rows, strict=True):
+        assert [float(a[k]) for k in drawn] == pytest.approx([float(b[k]) for k in drawn])
+        assert float(b["gyro_bias_q"]) != 0.0
     assert {r["outcome"] for r in live_rows} == {"landed"}
     for r in live_rows:
         assert r["gate_reason"] == "passed"

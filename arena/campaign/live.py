@@ -80,21 +80,27 @@ Disturbed trials
     time_offboard and time_to_floor.
 
 The vehicle model
-    The live vehicle process (vehicle.process) builds its plants with the default PLANT_PARAMS,
-    i.e. the paper's ideal vehicle, and has no way to take a plant error model (no drag, gyro
-    bias, thrust factors, motor lag, gyro noise). A campaign with a non-ideal [vehicle] is flown
-    on the ideal plant with a warning, the ground station's drag feed-forward is then zero, and
-    trials.csv reports the errors actually flown (bias 0, thrust factors 1). The [firmware]
-    parameters are passed through (vehicle.process.run's ``firmware_params``), with the
-    stationary-hover gyro recalibration off (the line-up hover would recalibrate, the
-    simulator's trials never do). The live mocap service measures with its own defaults (0.1 mm,
-    0.1 deg noise): LIVE_VEHICLE is the [vehicle] that matches the live fleet.
+    Each live vehicle flies its trial's error model: the campaign's [vehicle] (or the ideal
+    vehicle for an ``ideal`` trial), with the very gyro bias and thrust factors the simulator
+    draws for that trial's seed (runner.trials_of), handed to the vehicle process per vehicle
+    (vehicle.process.run's ``errors``) and mapped onto PLANT_PARAMS by the simulator's own
+    arena.errormodel.set_plant; trials.csv reports those draws. The gyro noise is the same
+    density but another realisation (the vehicle process seeds its streams by vehicle id). The
+    drawn bias is the residual of the power-on calibration, so the live gyro takes it once that
+    calibration is over. The ground station feeds the trial's drag forward
+    (Vehicle.feedforward(), as the simulator). The [firmware] parameters are passed through
+    (``firmware_params``), with the stationary-hover gyro recalibration off (the line-up hover
+    would recalibrate, the simulator's trials never do). The mocap service measures with its
+    own default noise (``LIVE_MOCAP_NOISE``, 0.1 mm, 0.1 deg; it takes no model yet): a
+    campaign with other mocap noise is flown with a warning.
+    With ``--connect`` the campaign still flies its own vehicle processes (above), with this
+    model; the existing fleet's vehicles, and whatever model they were started with, take no
+    part.
 """
 
 from __future__ import annotations
 
 import collections
-import dataclasses
 import gc
 import json
 import math
@@ -113,11 +119,10 @@ from typing import Any
 import numpy as np
 
 from arena.campaign.runner import Trial, trials_of
-from arena.campaign.spec import Campaign, Vehicle
+from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Vehicle
 
-# what the live fleet flies: vehicle.process's default PLANT_PARAMS (the ideal plant) seen by the
-# mocap service's default MOCAP_PARAMS (1e-4 m, 0.1 deg noise)
-LIVE_VEHICLE = Vehicle(mocap_pos_noise=1e-4, mocap_att_noise_deg=0.1)
+# (m, deg): what the live mocap service measures with, its default MOCAP_PARAMS
+LIVE_MOCAP_NOISE = (1e-4, 0.1)
 
 RUNUP = 2.0  # s of line flight before trial time 0 (the simulator starts in steady flight)
 X_LIMIT = 4.5  # m: the run-up starts inside this
@@ -206,14 +211,49 @@ class Processes:
             return ""
 
 
+def trial_vehicle(c: Campaign, t: Trial) -> Vehicle:
+    """The error model trial t flies: the campaign's [vehicle], or the ideal one (runner.build)."""
+    return c.vehicle if t.variant == "model" else IDEAL_VEHICLE
+
+
+def vehicle_errors(c: Campaign, slots: list) -> list[dict]:
+    """Per vehicle of a batch: its trial's model and drawn errors, as JSON for vehicle_main."""
+    from arena import errormodel
+
+    return [
+        {
+            "model": errormodel.to_builtins(trial_vehicle(c, s.trial)),
+            "gyro_bias": list(s.trial.gyro_bias),
+            "gamma": list(s.trial.gamma),
+        }
+        for s in slots
+    ]
+
+
 def vehicle_main() -> None:
     """Child entry point: ``python -c '...vehicle_main()' JSON`` runs vehicle.process.run with
-    the campaign's firmware parameters (the `arena vehicle` CLI exposes only --cmd-timeout)."""
+    the campaign's firmware parameters and each vehicle's trial errors (the `arena vehicle` CLI
+    exposes --cmd-timeout and one --model for all its vehicles, drawn per vehicle id, not per
+    trial seed)."""
+    import msgspec
+
     from vehicle import process
 
     a = json.loads(sys.argv[1])
+    errors = [
+        (msgspec.convert(e["model"], Vehicle), np.array(e["gyro_bias"]), np.array(e["gamma"]))
+        for e in a["errors"]
+    ]
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
-    sys.exit(process.run(a["ids"], a["connect"], a["arena"], firmware_params=a["firmware_params"]))
+    sys.exit(
+        process.run(
+            a["ids"],
+            a["connect"],
+            a["arena"],
+            firmware_params=a["firmware_params"],
+            errors=errors,
+        )
+    )
 
 
 def firmware_params(c: Campaign) -> dict[str, float]:
@@ -252,17 +292,12 @@ def check_campaign(c: Campaign) -> list[str]:
                 "use --backend sim"
             )
     notes = []
-    differs = [
-        name
-        for name in LIVE_VEHICLE.__struct_fields__
-        if name != "offboard_drag" and getattr(c.vehicle, name) != getattr(LIVE_VEHICLE, name)
-    ]
-    if differs:
+    flown = [c.vehicle] + ([IDEAL_VEHICLE] if c.ideal_too else [])
+    if any((v.mocap_pos_noise, v.mocap_att_noise_deg) != LIVE_MOCAP_NOISE for v in flown):
         notes.append(
-            "the live fleet cannot take the campaign's [vehicle] error model ("
-            + ", ".join(differs)
-            + "): vehicle.process builds the default (ideal) PLANT_PARAMS and the mocap service "
-            "measures with its default noise; every trial flies that vehicle"
+            f"the live mocap service measures with its default noise ({LIVE_MOCAP_NOISE[0]:g} m, "
+            f"{LIVE_MOCAP_NOISE[1]:g} deg), not the campaign's mocap_pos_noise / "
+            "mocap_att_noise_deg; the plant error model is flown as given"
         )
     for case in c.case:
         v = case.initial_speed
@@ -272,8 +307,6 @@ def check_campaign(c: Campaign) -> list[str]:
                 f"run-up fit in the arena before x0 = {c.start_x(case):.2f} m: the live vehicle "
                 "will not have settled at the line speed by trial time 0"
             )
-    if c.ideal_too:
-        notes.append("ideal_too: the 'ideal' trials fly the same live vehicle as the 'model' ones")
     return notes
 
 
@@ -468,6 +501,7 @@ class Fleet:
 
     def _fly(self, b: Batch, procs: Processes, vehicle_child, progress) -> None:
         from arena import ground, missions
+        from arena.errormodel import set_feedforward
         from channels import keys
         from channels import messages as msg
         from channels import transport as live
@@ -494,8 +528,8 @@ class Fleet:
             self._apply_links(s)
             by_id[s.vid] = s
         g.op["update_period"] = 1.0 / c.link.update_rate_hz
-        g.op["drag_lin"] = 0.0  # the live plant is the ideal vehicle (no drag to feed forward)
-        g.op["drag_quad"] = 0.0
+        for s in b.slots:  # the drag of the vehicle each trial flies, fed forward as simulated
+            set_feedforward(g.op[s.track.index], trial_vehicle(c, s.trial))
         pending: collections.deque = collections.deque()
         mocap_hold = max(0.0, c.link.mocap_delay - LIVE_LATENCY)
         h = c.height
@@ -832,8 +866,7 @@ def analyse(c: Campaign, b: Batch, s: Slot) -> tuple[dict, np.ndarray, float, np
                 f"the vehicle process ran {s.late_at_onset} steps late within "
                 f"{ONSET_WINDOW:g} s of the onset"
             )
-    trial = dataclasses.replace(s.trial, gyro_bias=(0.0, 0.0, 0.0), gamma=(1.0, 1.0, 1.0, 1.0))
-    row = metrics.record_row(trial, rec, trans, int(final), t_on, tau_stop)
+    row = metrics.record_row(s.trial, rec, trans, int(final), t_on, tau_stop)
     onset_pos = np.array(
         [metrics._interp(rec, F[n], t_on) if not math.isnan(t_on) else math.nan
          for n in ("x", "y", "z")]
@@ -973,6 +1006,7 @@ def run(
                             "connect": endpoints,
                             "arena": arena,
                             "firmware_params": fwp,
+                            "errors": vehicle_errors(c, b.slots),
                         }
                     ),
                 ]
@@ -1081,6 +1115,17 @@ def run(
 #     latest truth, 0-8 ms old (std 0.3-2.4 ms measured): at 1 m/s, mm of timing noise per frame
 #     that the offboard alpha-beta filter turns into cm/s of velocity-estimate error at the
 #     handover, so speed_after_hover from 1 m/s runs 0.01-0.07 m/s above the simulator's.
+# They hold for the ideal vehicle and for a vehicle with an error model (tests/test_campaign_live
+# TINY: Hummingbird drag, 5 ms motor lag, gyro noise, 0.3 deg/s residual gyro bias drawn per
+# trial; 3 runs, worst |live - sim|: speed_after_hover 0.033, impact_speed 0.024, onset_speed
+# 0.018, max_drift 0.038, climb_in_hover 0.004 m, time_to_floor / time_offboard 0.004 s after the
+# expected +0.03 s). They do NOT hold with thrust-factor errors or a hub height: the simulator's
+# prepared steady flight (arena.sim.prepare) trims for neither (its collective ignores mean gamma),
+# so its trials reach the onset still in a transient (vz up to 1.2 cm/s, against 0.1 cm/s without
+# them) that the live run-up has long settled; with campaigns/paper_fig5.toml's full [vehicle]
+# the climbs then differ by 2-3 cm, the impact speeds of trials that fall the last few cm after
+# the crash landing by up to 0.15 m/s, and speed_after_hover from 1 m/s by up to 0.10 m/s.
+# That is the simulator's start, not the transport; the tolerances are not widened for it.
 TOLERANCE: dict[str, float] = {
     "speed_after_hover": 0.08,  # m/s
     "impact_speed": 0.05,  # m/s
