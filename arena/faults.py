@@ -16,7 +16,8 @@ cmd-cut        vehicle id   command link down (offboard's command publisher, LIN
 data-cut       vehicle id   data link down both ways: updates (offboard) and telemetry (vehicle)
 latency        vehicle id   LINK.delay / jitter on its cmd (or data, or both) link
 loss           vehicle id   LINK.loss on its cmd (or data, or both) link
-kill           vehicle id   the vehicle process drops that vehicle (as if its power failed)
+kill           vehicle id   power cut (vehicle process): it falls, no telemetry, no token;
+                            cleared or expired, it powers on again on the floor below
 =============  ===========  =====================================================================
 
 Services that host a :class:`FaultBoard` with ``serve=True`` answer the queryable

@@ -12,6 +12,16 @@ take off along a vertical ramp, fly the mission (a hover grid by default, or cir
 lines at a set speed), re-take-off after an emergency landing once mocap is back, and — Section III
 — land with the regular controller when the vehicle's telemetry stops (data-channel failure), until
 the data channel is restored.
+
+A vehicle whose liveliness token goes (a ``kill`` fault cuts its power, its process stopped) is no
+longer commanded. When its token comes back (the kill cleared: it powers on resting on the floor
+where it fell) it starts from scratch, as a new vehicle: wait for its power-on calibration, take off
+vertically from where it lies, then fly the mission about its home pad: the reference steps from
+the fall point to the mission's start at flight height, a move no longer than its own mission's
+extent plus the drift of the fall (about 0.45 s from 1 m, at the speed it had).
+
+``MissionSpec.feedforward`` is the drag the controller feeds forward for every vehicle (`arena
+offboard --model`: Vehicle.feedforward() of the model the fleet flies), as the simulator does.
 """
 
 from __future__ import annotations

@@ -100,6 +100,9 @@ def test_model_items_file_then_keys_and_per_vehicle_draws():
     for name in ("offboard", "vehicle v01", "vehicle v02"):
         assert kids[name][kids[name].index("--model") + 1] == MODEL, kids[name]
     assert kids["vehicle v02"][kids["vehicle v02"].index("--seed") + 1] == "4"
+    parser = cli.build_parser()
+    for argv in kids.values():  # real subcommands, options they accept
+        assert callable(parser.parse_args(argv[len(ARENA) :]).func)
 
 
 # ---------------------------------------------------------------------- the model is flown
