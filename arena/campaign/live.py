@@ -292,12 +292,18 @@ def check_campaign(c: Campaign) -> list[str]:
                 "use --backend sim"
             )
     notes = []
-    flown = [c.vehicle] + ([IDEAL_VEHICLE] if c.ideal_too else [])
-    if any((v.mocap_pos_noise, v.mocap_att_noise_deg) != LIVE_MOCAP_NOISE for v in flown):
+    flown = [("model", c.vehicle)] + ([("ideal", IDEAL_VEHICLE)] if c.ideal_too else [])
+    other = [
+        f"{name} trials {v.mocap_pos_noise:g} m, {v.mocap_att_noise_deg:g} deg"
+        for name, v in flown
+        if (v.mocap_pos_noise, v.mocap_att_noise_deg) != LIVE_MOCAP_NOISE
+    ]
+    if other:
         notes.append(
             f"the live mocap service measures with its default noise ({LIVE_MOCAP_NOISE[0]:g} m, "
-            f"{LIVE_MOCAP_NOISE[1]:g} deg), not the campaign's mocap_pos_noise / "
-            "mocap_att_noise_deg; the plant error model is flown as given"
+            f"{LIVE_MOCAP_NOISE[1]:g} deg), not the mocap noise the simulator gives them ("
+            + "; ".join(other)
+            + "); the plant error model is flown as given"
         )
     for case in c.case:
         v = case.initial_speed
