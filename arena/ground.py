@@ -398,7 +398,8 @@ def run(
     pacer = Pacer(0.002)
     n_cmd = n_upd = rejected = 0
     print(
-        f"arena offboard: mission {spec.kind} on {connect or listen} (arena {arena})",
+        f"arena offboard: mission {spec.kind} on {connect or listen} (arena {arena}, drag "
+        f"feed-forward {spec.feedforward[0]:g} /s, {spec.feedforward[1]:g} /m)",
         file=log,
         flush=True,
     )

@@ -44,7 +44,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from arena.errormodel import IDEAL_VEHICLE, Vehicle, draw_errors, set_plant, vehicle_seed
+from arena.errormodel import (
+    IDEAL_VEHICLE,
+    Vehicle,
+    as_items,
+    draw_errors,
+    set_plant,
+    vehicle_seed,
+)
 from channels import messages as msg
 from vehicle import firmware, plant
 from vehicle.jit import jit
@@ -544,6 +551,8 @@ def run(
         file=log,
         flush=True,
     )
+    models = sorted({" ".join(as_items(v)) or "ideal" for v, _, _ in errors})
+    print(f"arena vehicle: plant model: {' | '.join(models)}", file=log, flush=True)
     try:
         while not stop["flag"]:
             deadline = t0 + steps * DT

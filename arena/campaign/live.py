@@ -1090,6 +1090,11 @@ def run(
         "vehicle_processes": resyncs,
         "vehicles": flown,
         "ground_loop_max_gap_ms": None if fleet is None else round(1e3 * fleet.max_gap, 1),
+        # what the vehicles flew: our own vehicle processes (with --connect too: the fleet's
+        # vehicles, and whatever model they were started with, take no part)
+        "vehicle_model": "each trial's: [vehicle] (ideal trials: the ideal vehicle) with the "
+        "simulator's draws of gyro bias and thrust factors for its seed",
+        "mocap_noise": {"pos_m": LIVE_MOCAP_NOISE[0], "att_deg": LIVE_MOCAP_NOISE[1]},
         "notes": notes,
     }
     return LiveResult(
