@@ -1137,8 +1137,9 @@ def run(
 # the climbs then differ by 2-3 cm, the impact speeds of trials that fall the last few cm after
 # the crash landing by up to 0.15 m/s, and speed_after_hover from 1 m/s by up to 0.10 m/s.
 # That is the simulator's start, not the transport (the same file with lead_time 2.5 s, the
-# transient decayed before the onset, gives simulated climbs and impact speeds within 0.02 m and
-# 0.05 m/s of the live ones, trial by trial); the tolerances are not widened for it.
+# transient decayed before the onset, gives simulated climbs within 0.015 m of the live ones
+# trial by trial, impact speeds within 0.04 m/s in 5 trials of 6, 0.12 in the sixth); the
+# tolerances are not widened for it.
 TOLERANCE: dict[str, float] = {
     "speed_after_hover": 0.08,  # m/s
     "impact_speed": 0.05,  # m/s
