@@ -91,7 +91,7 @@ def is_ideal(v: Vehicle) -> bool:
 
 # ------------------------------------------------------------------------------ --model items
 
-_KEY_VALUE = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)=(.*)$", re.S)
+_KEY_VALUE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*=(.*)$", re.S)
 
 
 class ModelError(ValueError):
