@@ -105,6 +105,25 @@ def test_model_items_file_then_keys_and_per_vehicle_draws():
         assert callable(parser.parse_args(argv[len(ARENA) :]).func)
 
 
+def test_live_plant_rows_are_the_simulators():
+    """A live vehicle handed a trial's model and draws gets the PLANT_PARAMS row the simulator
+    builds for that trial, field for field, except the gyro bias, which the vehicle process
+    applies once its power-on calibration ends."""
+    from arena.campaign import runner, spec
+    from vehicle import process
+
+    c = spec.load(MODEL)
+    b, trials = runner.build(c, ideal_too=True)
+    for t in (trials[0], trials[-1]):  # a "model" and an "ideal" trial
+        v = c.vehicle if t.variant == "model" else errormodel.IDEAL_VEHICLE
+        _, _, _, pp = process.new_fleet(["v01"], None, [(v, t.gyro_bias, t.gamma)])
+        sim_row = b.pp[t.index]
+        for name in sim_row.dtype.names:
+            want = np.zeros(3) if name == "gyro_bias" else sim_row[name]
+            assert np.array_equal(pp[0][name], want), (t.variant, name)
+    assert np.any(b.pp[trials[0].index]["gyro_bias"] != 0.0)
+
+
 # ---------------------------------------------------------------------- the model is flown
 
 
