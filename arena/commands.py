@@ -95,12 +95,22 @@ def _common(p, connect: bool = True) -> None:
 
 
 def cmd_router(args) -> int:
-    from channels.session import run_router
+    import os
+
+    from channels.session import fifo_priority, run_router
 
     listen = _endpoints(args.listen, "listen") or [DEFAULT_ENDPOINT]
     connect = _endpoints(args.connect, "connect")
+    # Every command crosses the router: its threads run under SCHED_FIFO at the priority of the
+    # other processes' Zenoh threads (vehicle.process.realtime), so a command is not queued behind
+    # ordinary work on a busy host (measured, 60 Hz one-way: p99 3-6 ms -> ~1 ms at load 3-4)
+    sched = fifo_priority(int(os.environ.get("ARENA_RT_PRIORITY", "10")) // 2)
     also = f", linking to {', '.join(connect)}" if connect else ""
-    print(f"arena router: listening on {', '.join(listen)}{also}", file=sys.stderr, flush=True)
+    print(
+        f"arena router: listening on {', '.join(listen)}{also} ({sched})",
+        file=sys.stderr,
+        flush=True,
+    )
     run_router(listen, connect=connect or None)
     return 0
 

@@ -3,14 +3,26 @@
 Starts a router, the mocap service, the ground station and N vehicles (``--per-process K`` hosts K
 per process) on loopback, lets them fly for ``--seconds``, then reports from telemetry: late steps
 per vehicle (a step starting > 1 period after its deadline), how many vehicles stayed on schedule
-(< 1 % late), how many are flying under offboard control, and the command latency (offboard publish
-to firmware use, Command.sent_ns against the vehicle's clock) p50 / p99. CPU during the window: the
+(< 1 % late), how many are flying under offboard control, and two command latencies, both from
+Command.sent_ns (the ground station's time.time_ns() before encoding) against the vehicle's
+time.time_ns(), p50 / p99 over the telemetry samples:
+
+* ``accept``: publish -> the firmware's receive_command accepted it, in the command subscriber's
+  callback as it arrived (telemetry ``cmd_accept_ms``);
+* ``use``: publish -> the end of the first 800 Hz step that used it (``cmd_latency_ms``), which
+  adds the wait for that step (0-1.25 ms) and the step itself.
+
+``--ping`` first measures the bare Zenoh one-way latency the same way (bench/zenoh_ping.py
+``--one-way``: the same Command payload, client sessions through an ``arena router``-like router
+process under SCHED_FIFO, the fleet's publisher QoS, 60 Hz, received on arrival and at an 800 Hz
+loop's steps) and prints it above the table. CPU during the window: the
 whole machine's busy share of its cores (/proc/stat), the arena processes' own share, and the
 1-minute load average (other work on the machine shows up as busy - arena).
 
     .venv/bin/python bench/bench_fleet.py --vehicles 6
     .venv/bin/python bench/bench_fleet.py --vehicles 24 --per-process 8
     .venv/bin/python bench/bench_fleet.py --matrix 12:1,24:1,24:8,50:25,50:50   # one table
+    .venv/bin/python bench/bench_fleet.py --ping --matrix 1:1,50:25 --seconds 10  # vs bare ping
 
 A row passes (ok) when every vehicle is under 1 % late steps, every vehicle is in offboard flight
 and the command latency p99 is under 5 ms.
@@ -81,14 +93,9 @@ def run_one(n: int, per_process: int, seconds: float, mission: str, verbose: boo
         row["cpu_arena"] = 100.0 * (p1 - p0) / max(a1 - a0, 1.0) * 1.0  # same scale
         row["ncpu"] = ncpu
         arena.pump()
-        lat = np.array(
-            [
-                t.cmd_latency_ms
-                for h in arena.tel_history.values()
-                for t in h
-                if math.isfinite(t.cmd_latency_ms)
-            ]
-        )
+        samples = [t for h in arena.tel_history.values() for t in h]
+        lat = np.array([t.cmd_latency_ms for t in samples if math.isfinite(t.cmd_latency_ms)])
+        acc = np.array([t.cmd_accept_ms for t in samples if math.isfinite(t.cmd_accept_ms)])
         fracs, flying, missing = [], 0, 0
         for v in ids:
             t, s = arena.tel.get(v), start.get(v)
@@ -107,6 +114,8 @@ def run_one(n: int, per_process: int, seconds: float, mission: str, verbose: boo
         row["p50"] = float(np.percentile(lat, 50)) if lat.size else math.nan
         row["p99"] = float(np.percentile(lat, 99)) if lat.size else math.nan
         row["lat_max"] = float(lat.max()) if lat.size else math.nan
+        row["acc_p50"] = float(np.percentile(acc, 50)) if acc.size else math.nan
+        row["acc_p99"] = float(np.percentile(acc, 99)) if acc.size else math.nan
         row["ok"] = bool(
             row["on_schedule"] == n and flying == n and lat.size and row["p99"] < P99_OK_MS
         )
@@ -117,7 +126,8 @@ def run_one(n: int, per_process: int, seconds: float, mission: str, verbose: boo
 
 HEADER = (
     f"{'N':>4} {'layout':>14} {'late max':>9} {'late med':>9} {'on sched':>9} {'flying':>7}"
-    f" {'cmd p50':>8} {'cmd p99':>8} {'cmd max':>8} {'cpu busy':>9} {'arena':>6} {'load1':>6}  ok"
+    f" {'acc p50':>8} {'acc p99':>8} {'use p50':>8} {'use p99':>8} {'use max':>8}"
+    f" {'cpu busy':>9} {'arena':>6} {'load1':>6}  ok"
 )
 
 
@@ -126,9 +136,19 @@ def fmt(r: dict) -> str:
     return (
         f"{r['n']:>4} {layout:>14} {100 * r['late_max']:>8.2f}% {100 * r['late_med']:>8.2f}%"
         f" {r['on_schedule']:>4}/{r['n']:<4} {r['flying']:>3}/{r['n']:<3}"
+        f" {r['acc_p50']:>6.2f}ms {r['acc_p99']:>6.2f}ms"
         f" {r['p50']:>6.2f}ms {r['p99']:>6.2f}ms {r['lat_max']:>6.2f}ms"
         f" {r['cpu_busy']:>8.0f}% {r['cpu_arena']:>5.0f}% {r['load1']:>6.2f}"
         f"  {'yes' if r['ok'] else 'NO'}"
+    )
+
+
+def bare_ping(n: int = 600) -> None:
+    """bench/zenoh_ping.py --one-way --router process --router-rt, printed as it prints it."""
+    from bench import zenoh_ping
+
+    zenoh_ping.main(
+        ["--one-way", "-n", str(n), "--warmup", "60", "--router", "process", "--router-rt"]
     )
 
 
@@ -140,6 +160,9 @@ def main(argv=None) -> int:
     ap.add_argument("--mission", default="circle", choices=("hover", "circle", "line"))
     ap.add_argument(
         "--matrix", default="", help="comma-separated N:K runs, e.g. 12:1,24:8,50:50 (one table)"
+    )
+    ap.add_argument(
+        "--ping", action="store_true", help="first, the bare Zenoh one-way latency the same way"
     )
     a = ap.parse_args(argv)
     runs = (
@@ -154,6 +177,8 @@ def main(argv=None) -> int:
         f" arena = these processes",
         flush=True,
     )
+    if a.ping:
+        bare_ping()
     print(HEADER, flush=True)
     rows = []
     for n, k in runs:

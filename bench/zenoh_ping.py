@@ -14,12 +14,32 @@ link, which is what the fleet gets in peer mode.
 
     .venv/bin/python bench/zenoh_ping.py [-n 2000] [--warmup 500] [--mode client|peer]
                                          [--size 64 | --command] [--router thread|process]
+
+``--one-way`` measures what the fleet's command latency measures, the same way, so the two can be
+compared: the sender is set up as the ground station (``channels.transport.open_session``, a
+client through the router, and ``channels.transport.command_publisher``: REAL_TIME, DROP, not
+express) and stamps each :class:`channels.messages.Command` with ``sent_ns = time.time_ns()``
+before encoding it (98 B on the wire, as the ground station's); the receiver is set up as the
+vehicle process and takes ``time.time_ns() - sent_ns`` once the command is decoded. Both
+processes take SCHED_FIFO as the fleet's do (``vehicle.process.realtime``, ``ARENA_RT_PRIORITY=0``
+turns it off). ``--rate`` sends at the fleet's 60 Hz per vehicle (default) rather than back to
+back, since an idle link's wake-ups are part of what a command pays; ``--rate 0`` is a ping-pong
+instead (the receiver echoes each command, the sender waits for the echo before the next), the
+hot path, still timed one way at the receiver. The receiver's handler:
+
+* ``callback`` (default): on Zenoh's network thread as the sample arrives, as the vehicle
+  process's command subscriber does (its ``receive_command`` runs there): **publish -> accept**;
+* ``poll``: a RingChannel drained by an 800 Hz loop, as the vehicle's step loop did before:
+  **publish -> the next 1.25 ms step**, which adds the wait for that step.
+
+    .venv/bin/python bench/zenoh_ping.py --one-way [-n 1200] [--rate 60] [--handler callback|poll]
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import socket
 import subprocess
 import sys
@@ -95,6 +115,145 @@ def ping(endpoint: str, mode: str, express: bool, n: int, warmup: int, payload: 
         out.put(("ok", rtt.tolist()))
 
 
+# --- one-way, as the fleet's command channel ---------------------------------------------------
+
+
+def _fleet_priority() -> str:
+    from vehicle.process import RT_PRIORITY, realtime
+
+    return realtime(RT_PRIORITY // 2)  # as the vehicle and the ground station, before the session
+
+
+def receiver(endpoint: str, mode: str, handler: str, n: int, ready, out) -> None:
+    """The vehicle's side: decode each Command and record now - sent_ns (ns)."""
+    import zenoh
+
+    from channels import messages
+    from channels import transport as live
+    from vehicle.process import DT, RT_PRIORITY, realtime
+
+    sched = _fleet_priority()
+    lat: list[int] = []
+    with live.open_session(connect=[endpoint], mode=mode) as s:
+        Command, decode = messages.Command, messages.decode
+        if handler == "callback":
+            import threading
+
+            done = threading.Event()
+            echo = live.command_publisher(s, PONG)  # ping-pong (--rate 0): the sender waits
+
+            def on_cmd(sample) -> None:
+                payload = sample.payload.to_bytes()
+                if payload == STOP:  # the sender is done (some may have been dropped)
+                    done.set()
+                    return
+                c = decode(payload, Command)
+                lat.append(time.time_ns() - c.sent_ns)
+                echo.put(payload)
+                if len(lat) >= n:
+                    done.set()
+
+            sub = s.declare_subscriber(PING, zenoh.handlers.Callback(on_cmd, indirect=False))
+            ready.set()
+            done.wait(600)
+        else:
+            sub = s.declare_subscriber(PING, zenoh.handlers.RingChannel(64))
+            ready.set()
+            realtime(RT_PRIORITY)  # the step loop's own priority
+            t0, k, stopped = time.monotonic(), 0, False
+            while len(lat) < n and not stopped:
+                k += 1
+                deadline = t0 + k * DT
+                now = time.monotonic()
+                if now < deadline:
+                    time.sleep(deadline - now)
+                elif now - deadline > 0.02:
+                    t0 = time.monotonic() - k * DT
+                while (smp := sub.try_recv()) is not None:
+                    payload = smp.payload.to_bytes()
+                    if payload == STOP:
+                        stopped = True
+                        break
+                    c = decode(payload, Command)
+                    lat.append(time.time_ns() - c.sent_ns)
+        sub.undeclare()
+    out.put(("ok", lat[:n], sched))
+
+
+def sender(endpoint: str, mode: str, rate: float, n: int, warmup: int, out) -> None:
+    """The ground station's side: Command with sent_ns = time.time_ns(), encoded, put."""
+    from channels import messages
+    from channels import session as zs
+    from channels import transport as live
+
+    sched = _fleet_priority()
+    with live.open_session(connect=[endpoint], mode=mode) as s:
+        pub = live.command_publisher(s, PING)
+        pingpong = rate <= 0
+        # only a ping-pong listens to the echoes (an unread FIFO would block Zenoh's thread)
+        echoes = zs.queue_subscriber(s, PONG, capacity=16) if pingpong else None
+        if not zs.wait_matching(pub, timeout=10.0):
+            out.put(("error", "receiver never subscribed", sched))
+            return
+        period = 1.0 / rate if rate > 0 else 0.0
+        t0 = time.monotonic()
+        seq0 = int(time.time() * 1000)
+        for i in range(warmup + n):
+            if period:
+                deadline = t0 + i * period
+                now = time.monotonic()
+                if now < deadline:
+                    time.sleep(deadline - now)
+            c = messages.Command(
+                seq=seq0 + i, c=9.81, p=0.01, q=-0.02, r=0.003, mocap_ok=True,
+                sent_ns=time.time_ns(),
+            )  # fmt: skip
+            pub.put(messages.encode(c))
+            if echoes is not None:
+                echoes.recv()  # blocking: the parent's timeout guards a lost echo
+        time.sleep(0.1)
+        for _ in range(3):
+            pub.put(STOP)
+            time.sleep(0.01)
+        size = len(messages.encode(c))
+    out.put(("sent", size, sched))
+
+
+def one_way(endpoint: str, mode: str, handler: str, rate: float, n: int, warmup: int) -> dict:
+    """Run sender and receiver processes; the receiver's latencies (ms) after the warm-up."""
+    ctx = mp.get_context("spawn")
+    ready, out_rx, out_tx = ctx.Event(), ctx.Queue(), ctx.Queue()
+    rx = ctx.Process(target=receiver, args=(endpoint, mode, handler, warmup + n, ready, out_rx))
+    rx.start()
+    tx = None
+    try:
+        if not ready.wait(60):
+            raise SystemExit("receiver did not start")
+        tx = ctx.Process(target=sender, args=(endpoint, mode, rate, n, warmup, out_tx))
+        tx.start()
+        status, size, tx_sched = out_tx.get(timeout=600)
+        if status != "sent":
+            raise SystemExit(size)
+        status, lat, rx_sched = out_rx.get(timeout=60)
+    finally:
+        for p in (rx, tx):
+            if p is not None:
+                p.join(5)
+                if p.is_alive():
+                    p.terminate()
+    ms = np.asarray(lat[warmup:], dtype=float) / 1e6
+    return {"ms": ms, "size": size, "sched": (tx_sched, rx_sched)}
+
+
+def print_one_way(label: str, r: dict) -> None:
+    ms = r["ms"]
+    p50, p99, mx = np.percentile(ms, 50), np.percentile(ms, 99), ms.max()
+    print(
+        f"  {label:<34} p50 {p50:.3f} ms   p99 {p99:.3f} ms   max {mx:.3f} ms   (n={ms.size})",
+        flush=True,
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("-n", type=int, default=2000, help="measured round trips")
@@ -104,6 +263,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--command", action="store_true", help="send an encoded messages.Command")
     ap.add_argument("--no-express", dest="express", action="store_false")
     ap.add_argument("--router", choices=("thread", "process"), default="thread")
+    ap.add_argument(
+        "--router-rt",
+        action="store_true",
+        help="--router process under SCHED_FIFO (chrt), as `arena router` runs",
+    )
+    ap.add_argument("--one-way", action="store_true", help="as the fleet's command channel")
+    ap.add_argument("--rate", type=float, default=60.0, help="--one-way: Hz (0: back to back)")
+    ap.add_argument(
+        "--handler",
+        choices=("callback", "poll", "both"),
+        default="both",
+        help="--one-way: receive on arrival (callback), or at an 800 Hz loop's steps (poll)",
+    )
     args = ap.parse_args(argv)
 
     from channels import session as zs
@@ -116,14 +288,46 @@ def main(argv: list[str] | None = None) -> None:
     if args.router == "thread":
         _, stop = zs.start_router_thread([endpoint])
     else:
+        rt = os.environ.get("ARENA_RT_PRIORITY", "10")
+        chrt = ["chrt", "-f", str(max(1, int(rt) // 2))] if args.router_rt and rt != "0" else []
         router_proc = subprocess.Popen(
-            [sys.executable, "-m", "channels.session", "--listen", endpoint],
+            [*chrt, sys.executable, "-m", "channels.session", "--listen", endpoint],
             stdout=subprocess.PIPE,
             text=True,
         )
         if not router_proc.stdout.readline().startswith("router ready"):
             raise SystemExit("router process failed to start")
     t_router = time.perf_counter() - t0
+
+    if args.one_way:
+        try:
+            handlers = ("callback", "poll") if args.handler == "both" else (args.handler,)
+            if args.rate <= 0:
+                handlers = ("callback",)  # only the callback receiver echoes
+            results = {
+                h: one_way(endpoint, args.mode, h, args.rate, args.n, args.warmup) for h in handlers
+            }
+        finally:
+            if stop is not None:
+                stop.set()
+            if router_proc is not None:
+                router_proc.terminate()
+                router_proc.wait(10)
+        first = next(iter(results.values()))
+        print(
+            f"zenoh one-way, as the command channel: {first['size']} B Command, "
+            f"{args.rate:g} Hz, {args.mode} sessions, router {args.router}"
+            f"{' SCHED_FIFO' if args.router_rt else ''}, "
+            f"scheduling sender/receiver: {' / '.join(first['sched'])}; "
+            f"load average {os.getloadavg()[0]:.2f}"
+        )
+        names = {
+            "callback": "publish -> on arrival (callback)",
+            "poll": "publish -> next 800 Hz step",
+        }
+        for h, r in results.items():
+            print_one_way(names[h], r)
+        return
 
     ctx = mp.get_context("spawn")
     ready, out = ctx.Event(), ctx.Queue()

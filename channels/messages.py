@@ -189,6 +189,10 @@ class Telemetry(msgspec.Struct, frozen=True, tag="telemetry"):
     cmd_latency_ms: float = float("nan")  # last command's publish-to-use latency, if clocks agree
     transitions: list[Transition] = []  # most recent transitions, newest last
     schema: Schema = SCHEMA
+    # last command's publish-to-accepted latency (the firmware latched it on arrival), ms; inf
+    # while none has been accepted (as cmd_age). A field added with a default: old and new peers
+    # decode each other (the schema is unchanged)
+    cmd_accept_ms: float = float("inf")
 
 
 Message = Command | StateUpdate | MocapPose | Truth | Telemetry | TruthBatch | MocapBatch
@@ -222,7 +226,7 @@ def _batch_ok(msg) -> bool:
         return False
 
 
-_MAY_BE_INF = frozenset({"cmd_age", "update_age", "cmd_latency_ms"})
+_MAY_BE_INF = frozenset({"cmd_age", "update_age", "cmd_latency_ms", "cmd_accept_ms"})
 
 _decoders: dict[type, msgspec.msgpack.Decoder] = {}
 _encoder = msgspec.msgpack.Encoder()

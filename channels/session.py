@@ -30,7 +30,15 @@ Facts measured against eclipse-zenoh 1.10.2 (Python) that shape this module:
 - A plain Python callable handler runs on a separate Python thread ("indirect"); calling the Zenoh
   API from it (put, get, declare, close) works. ``Callback(..., indirect=False)`` runs on the
   network thread: a ``get`` inside it stalls until its timeout, and ``session.close()`` inside it
-  deadlocks. We use channel handlers (RingChannel/FifoChannel) drained by our own loops instead.
+  deadlocks. We use channel handlers (RingChannel/FifoChannel) drained by our own loops, except
+  where the arrival itself matters, with ``indirect=False`` and no Zenoh call but ``put``: the
+  vehicle's command subscriber (the firmware accepts a command as it arrives) and the mocap
+  service's truth subscriber (it notes the arrival time). Such a callback takes the GIL, so it
+  never runs in the middle of a compiled step, and waits for it while the loop runs Python.
+- SCHED_FIFO helps the tail, not the median (60 Hz one-way Command through a router process,
+  measured with bench/zenoh_ping.py --one-way at load 3-4): p50 0.55-0.65 ms either way, p99
+  3-6 ms -> ~1 ms with the router's threads under SCHED_FIFO too. A back-to-back ping-pong timed
+  the same way: p50 0.09 ms with normal scheduling, 0.25-0.27 ms with SCHED_FIFO.
 
 Never carry a session across ``fork``: use the ``spawn`` start method or separate programs.
 """
@@ -143,6 +151,19 @@ def router_config(listen: list[str] | str, connect: list[str] | str | None = Non
     return make_config(
         "router", connect=None if not connect else _endpoints(connect), listen=_endpoints(listen)
     )
+
+
+def fifo_priority(priority: int) -> str:
+    """SCHED_FIFO ``priority`` for the calling thread and the threads it starts from now on (0:
+    leave ordinary scheduling); what it did, for the log. The router's twin of
+    ``vehicle.process.realtime``, which the other arena processes use, without its imports."""
+    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
+        return "normal scheduling"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError:
+        return "normal scheduling (SCHED_FIFO not permitted)"
+    return f"SCHED_FIFO {priority}"
 
 
 def run_router(

@@ -5,9 +5,13 @@ The loop is the thin shell of principle 3 around the very functions the lockstep
 
 * every 1.25 ms against ``time.monotonic`` (sleep to the next deadline; a step that starts more than
   one period after its deadline is *late* and counted);
-* drain the command and state-update channels (Zenoh ring handlers, never a callback), decode with
-  :func:`channels.messages.decode` (a payload that fails is counted in ``rejected_decode``) and hand
-  the values to the firmware, which counts NaN / out-of-range / stale ones itself;
+* a command is decoded and handed to the firmware's ``receive_command`` (validation and latch) in
+  the subscriber's callback as it arrives, as a radio-receive interrupt does on a real vehicle; the
+  next step uses it. State updates are drained from a Zenoh ring handler at each step. Both decode
+  with :func:`channels.messages.decode` (a payload that fails is counted in ``rejected_decode``);
+  the firmware counts NaN / out-of-range / stale values itself. Telemetry reports both latencies
+  of the last command: publish -> accepted (``cmd_accept_ms``) and publish -> the end of the first
+  step that used it (``cmd_latency_ms``, which adds the wait for that step);
 * one compiled call steps every hosted vehicle (inputs in, firmware, plant);
 * truth pose at 200 Hz for the mocap service as ONE :class:`~channels.messages.TruthBatch` per tick
   for all hosted vehicles (one Zenoh put, not K); the per-vehicle truth keys are still published,
@@ -231,6 +235,13 @@ def step_hosted(fw, fp, ps, pp, alive, t, cmds, n_cmd, upds, n_upd, accepted) ->
             plant.step(ps[i], pp[i], fw[i].f_cmd, t, fp[i].dt)
 
 
+@jit
+def accept_command(fw, fp, i, seq, c, p, q, r, mocap_ok, t) -> bool:
+    """firmware.receive_command for hosted vehicle i, called on a command's arrival (arrays and an
+    index in: a Python call with record views would cost ~10 us instead of ~1)."""
+    return firmware.receive_command(fw[i], fp[i], seq, c, p, q, r, mocap_ok, t)
+
+
 Errors = tuple[Vehicle, np.ndarray, np.ndarray]  # (model, residual gyro bias (3,), gamma (4,))
 
 
@@ -301,7 +312,8 @@ class Hosted:
     vid: str
     index: int
     rejected_decode: int = 0
-    cmd_latency_ms: float = math.nan
+    cmd_latency_ms: float = math.nan  # last command: publish -> first step that used it
+    cmd_accept_ms: float = math.inf  # last command: publish -> accepted by the firmware
     truth_seq: int = 0
     tel_seq: int = 0
     alive: bool = True
@@ -393,6 +405,7 @@ def telemetry(
         steps=steps,
         late_steps=late,
         cmd_latency_ms=h.cmd_latency_ms,
+        cmd_accept_ms=h.cmd_accept_ms,
         transitions=h.transitions,
     )
 
@@ -422,6 +435,7 @@ def warm_up() -> None:
     upds = np.zeros((INBOX, UPD_COLS))
     acc = np.zeros(INBOX, dtype=np.bool_)
     step_hosted(fw, fp, ps, pp, np.ones(1, np.bool_), 0.0, cmds, 0, upds, 0, acc)
+    accept_command(fw, fp, 0, 0, 0.0, 0.0, 0.0, 0.0, False, 0.0)
     pack_truth(ps, np.zeros((1, 10)))
     msg.encode(telemetry(Hosted("v01", 0), fw, 0.0, 0, 0))
     from channels.transport import LinkedPublisher, set_link
@@ -495,9 +509,38 @@ def run(
     session = live.open_session(connect=connect, listen=listen)
     cmd_subs, upd_subs, truth_pubs, tokens = [], [], [], []
     links = LinkSet()
-    for vid in ids:
+    pending: list = []  # (hosted, sent_ns) of commands accepted since the last step began
+    steps = 0  # steps done (the loop's counter; the command callback reads it for t)
+
+    def on_command(h: Hosted):
+        i = h.index
+
+        def on_cmd(sample) -> None:
+            # Zenoh's network thread, as the sample arrives (a radio-receive interrupt): validate
+            # and latch now, holding the GIL, so never in the middle of a compiled step. t is the
+            # step that will use it (the one running or next), as when drained at a step's start.
+            try:
+                c = msg.decode(sample.payload.to_bytes(), msg.Command)
+            except msg.RejectedMessage:
+                h.rejected_decode += 1
+                return
+            if not alive[i]:
+                return  # powered off (kill fault): the radio is dead too
+            if not fw["poweron_cal_done"][i]:
+                h.held_cmds += 1  # calibrating on the floor: not yet
+                return
+            ok = accept_command(fw, fp, i, c.seq, c.c, c.p, c.q, c.r, c.mocap_ok, steps * DT)
+            if ok and c.sent_ns > 0:
+                h.cmd_accept_ms = (time.time_ns() - c.sent_ns) / 1e6
+                pending.append((h, c.sent_ns))  # after the latch: see the step loop
+
+        return on_cmd
+
+    for vid, h in zip(ids, hosted, strict=True):
         cmd_subs.append(
-            session.declare_subscriber(live.cmd_key(arena, vid), zenoh.handlers.RingChannel(64))
+            session.declare_subscriber(
+                live.cmd_key(arena, vid), zenoh.handlers.Callback(on_command(h), indirect=False)
+            )
         )
         upd_subs.append(
             session.declare_subscriber(live.update_key(arena, vid), zenoh.handlers.RingChannel(16))
@@ -535,8 +578,6 @@ def run(
     # as long as the command timeout. Freeze them so the cyclic GC never walks them again.
     gc.collect()
     gc.freeze()
-    cmd_sent_ns = [0] * INBOX
-    cmd_owner = [None] * INBOX
     sched = realtime()
     steps = late = resyncs = 0
     alive_all = True
@@ -545,7 +586,7 @@ def run(
     mono = time.monotonic
     sleep = time.sleep
     decode = msg.decode
-    Command, StateUpdate, Rejected = msg.Command, msg.StateUpdate, msg.RejectedMessage
+    StateUpdate, Rejected = msg.StateUpdate, msg.RejectedMessage
     print(
         f"arena vehicle: {', '.join(ids)} on {connect or listen} (arena {arena}, {sched})",
         file=log,
@@ -571,30 +612,6 @@ def run(
             n_cmd = n_upd = 0
             for i in live_idx:
                 h = hosted[i]
-                sub = cmd_subs[i]
-                while n_cmd < INBOX:
-                    s = sub.try_recv()
-                    if s is None:
-                        break
-                    try:
-                        c = decode(s.payload.to_bytes(), Command)
-                    except Rejected:
-                        h.rejected_decode += 1
-                        continue
-                    if not fw["poweron_cal_done"][i]:
-                        h.held_cmds += 1  # calibrating on the floor: not yet
-                        continue
-                    row = cmds[n_cmd]
-                    row[0] = i
-                    row[1] = c.seq
-                    row[2] = c.c
-                    row[3] = c.p
-                    row[4] = c.q
-                    row[5] = c.r
-                    row[6] = 1.0 if c.mocap_ok else 0.0
-                    cmd_sent_ns[n_cmd] = c.sent_ns
-                    cmd_owner[n_cmd] = h
-                    n_cmd += 1
                 sub = upd_subs[i]
                 while n_upd < INBOX:
                     s = sub.try_recv()
@@ -620,13 +637,14 @@ def run(
                     row[11] = 1.0 if u.stationary else 0.0
                     n_upd += 1
             # ------------------------------------------------------------ one step, all vehicles
+            # commands latched before this swap are used by this step; one latched in between
+            # (the callback appends after latching) counts for the next step: never early
+            used, pending = pending, []
             step_hosted(fw, fp, ps, pp, alive, t, cmds, n_cmd, upds, n_upd, accepted)
-            if n_cmd:
+            if used:
                 now_ns = time.time_ns()
-                for j in range(n_cmd):
-                    if accepted[j] and cmd_sent_ns[j] > 0:
-                        h = cmd_owner[j]
-                        h.cmd_latency_ms = (now_ns - cmd_sent_ns[j]) / 1e6
+                for h, sent_ns in used:
+                    h.cmd_latency_ms = (now_ns - sent_ns) / 1e6
             steps += 1
             # ------------------------------------------------------------ outputs
             # truth at 200 Hz: all hosted vehicles in one message, one put
@@ -680,13 +698,12 @@ def run(
                                 uncalibrated.remove(i)
                             print(f"arena vehicle: {h.vid} killed by fault", file=log, flush=True)
                             continue
-                        for sub in (cmd_subs[i], upd_subs[i]):  # what queued while it was off
-                            while sub.try_recv() is not None:
-                                pass
+                        while upd_subs[i].try_recv() is not None:  # queued while it was off
+                            pass
                         power_on(fw, ps, pp, i, t)
                         uncalibrated.append(i)
                         h.held_cmds, h.n_transitions, h.transitions = 0, -1, []
-                        h.cmd_latency_ms = math.nan
+                        h.cmd_latency_ms, h.cmd_accept_ms = math.nan, math.inf
                         tokens[i] = live.declare_alive(session, arena, h.vid)
                         x, y, _ = ps["pos"][i].tolist()
                         print(
