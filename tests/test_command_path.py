@@ -1,0 +1,78 @@
+"""The command path of a live vehicle process: accepted on arrival, used by the next step, both
+latencies reported in telemetry.
+
+A real router and one `arena vehicle` process on a loopback port of their own; the test sends the
+commands itself.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+from live_helpers import LiveArena
+
+from channels import keys
+from channels import messages as msg
+from channels import session as zs
+from channels import transport as live
+
+ARENA = "cmdpath"
+
+
+@pytest.fixture
+def vehicle(tmp_path):
+    a = LiveArena(tmp_path, arena=ARENA)
+    try:
+        a.start_router()
+        a.start("v01", "vehicle", "--id", "v01")
+        a.observe(truth=False)
+        # powered on: 2 s of gyro calibration on the floor, commands held meanwhile
+        a.wait(lambda: "v01" in a.tel and a.tel["v01"].reason != "calibrating", 30.0, "calibrated")
+        yield a
+    finally:
+        a.close()
+
+
+def _send(pub, seq: int) -> None:
+    pub.put(
+        msg.encode(
+            msg.Command(seq=seq, c=0.0, p=0.0, q=0.0, r=0.0, mocap_ok=True, sent_ns=time.time_ns())
+        )
+    )
+
+
+def test_one_command_accepted_then_used_both_latencies_reported(vehicle) -> None:
+    """One command, nothing after it: telemetry then reports that command's two latencies, and
+    being stamped on one clock, accepted (on arrival) can come no later than used (the end of
+    the first step after it). A stale repeat is counted and changes neither."""
+    a = vehicle
+    tel0 = a.tel["v01"]
+    assert math.isinf(tel0.cmd_accept_ms) and math.isnan(tel0.cmd_latency_ms)  # none yet
+    pub = live.command_publisher(a.session, keys.cmd(ARENA, "v01"))
+    assert zs.wait_matching(pub, 10.0)
+    seq = int(time.time() * 1000)
+    _send(pub, seq)
+    a.wait(lambda: math.isfinite(a.tel["v01"].cmd_latency_ms), 10.0, "the command's latencies")
+    t = a.tel["v01"]
+    assert 0.0 < t.cmd_accept_ms <= t.cmd_latency_ms, (t.cmd_accept_ms, t.cmd_latency_ms)
+    assert t.stale_cmd == 0 and t.rejected_cmd == 0
+    first = (t.cmd_accept_ms, t.cmd_latency_ms)
+
+    _send(pub, seq)  # a replay: ignored and counted, the reported latencies stay those of seq
+    a.wait(lambda: a.tel["v01"].stale_cmd == 1, 10.0, "the replay counted")
+    t = a.tel["v01"]
+    assert (t.cmd_accept_ms, t.cmd_latency_ms) == first
+    pub.undeclare()
+    assert a.alive("v01"), a.log("v01")
+
+
+def test_garbage_on_the_command_key_is_counted_in_the_callback(vehicle) -> None:
+    a = vehicle
+    pub = a.session.declare_publisher(keys.cmd(ARENA, "v01"))
+    assert zs.wait_matching(pub, 10.0)
+    for payload in (b"", b"\xc1", b"not msgpack"):
+        pub.put(payload)
+    a.wait(lambda: a.tel["v01"].rejected_decode == 3, 10.0, "three rejected payloads")
+    assert a.alive("v01"), a.log("v01")
