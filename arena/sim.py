@@ -25,7 +25,7 @@ from vehicle.jit import jit
 from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, IDLE, MOTORS_OFF, OFFBOARD
 from vehicle.records import Field, RecordSpec
 from vehicle.rng import seed_state
-from vehicle.rotation import euler_to_quat, quat_to_euler
+from vehicle.rotation import euler_to_quat, quat_to_euler, quat_to_R
 
 # fault kinds and triggers
 NO_FAULT, MOCAP_OUTAGE, OCCLUSION, COMMAND_LOSS, DATA_LOSS = 0, 1, 2, 3, 4
@@ -134,61 +134,102 @@ def new_batch(m: int, seeds: np.ndarray | int = 0) -> Batch:
 
 def prepare(b: Batch) -> None:
     """Put every vehicle in steady flight: at its mission's start, moving at the mission velocity
-    with the trim attitude that balances drag, the onboard and offboard estimates converged and the
-    offboard integrators holding what the feed-forward misses (inflow, drag-model mismatch).
+    with the trim attitude that balances drag, and every loop already where it settles, so a
+    trial's fault meets the vehicle as it would after a long flight, not in a start transient:
+
+    - the rotors give equal thrusts, plus the differential that holds off the rotor-drag moment
+      (hub_height); the motor commands divide out the true thrust factors and the inflow;
+    - the rate estimate (17)-(18) carries its steady offset: the residual gyro bias plus
+      lambda / (1 - lambda) dt l_model / I, the model moment it credits at every step;
+    - the command (c, p, q, r) is what the firmware's rate loop (26) needs to produce l_model, and
+      the ground station's attitude error is the one that commands those rates;
+    - the offboard integrators hold what the feed-forward misses (inflow, drag-model mismatch),
+      and the vehicle flies ahead of the reference by what the mocap latency hides, so that the
+      ground station's (delayed) estimate is on it.
     """
     for i in range(b.m):
-        mi = b.mission[i]
+        mi, pp, fw, fp, os, op = b.mission[i], b.pp[i], b.fw[i], b.fp[i], b.os[i], b.op[i]
         v = np.array(mi["v"], dtype=float)
-        p0 = np.array(mi["p0"], dtype=float)
-        b.ps["pos"][i] = p0
-        b.ps["vel"][i] = v
-        theta, phi, c, inflow = _trim(b.pp[i], v)
-        qw, qx, qy, qz = euler_to_quat(0.0, theta, phi)
-        b.ps["quat"][i] = (qw, qx, qy, qz)
-        c_cmd = c / inflow  # what must be commanded for the rotors to produce c
-        b.ps["f"][i] = (
-            b.pp["m_B"][i] * c / 4.0 * np.asarray(b.pp["gamma"][i]) / np.mean(b.pp["gamma"][i])
+        p0 = np.array(mi["p0"], dtype=float)  # where the ground station sees it
+        # the newest frame is on average this old when the ground station uses it: the latency,
+        # half its jitter and half a frame period
+        lm = b.link_mocap[i]
+        lag = float(lm["delay"]) + 0.5 * float(lm["jitter"]) + 0.5 / float(b.mp["rate_hz"][i])
+        x0 = p0 + v * lag  # where it is
+        theta, phi, c, inflow, (ub, vb) = _trim(pp, v)
+        m, arm = float(pp["m_B"]), float(pp["l"])
+        # rotor thrusts: the hub moment of rotor drag, h m (-k ub) about y and -h m (-k vb) about
+        # x (vehicle.plant), is held off by l (f3 - f1) and l (f2 - f4)
+        lever = float(pp["hub_height"]) * m * float(pp["rotor_drag"]) / arm
+        d13, d24 = lever * ub, -lever * vb
+        f = m * c / 4.0 + np.array([-d13, d24, d13, -d24]) / 2.0
+        gamma = np.asarray(pp["gamma"], dtype=float)
+        f_c = f / (gamma * inflow)  # what the firmware commands for the rotors to give f
+        want = np.asarray(fw["gamma_hat"], dtype=float) * f_c  # what it believes they give
+        c_cmd = float(want.sum()) / float(fp["m_B"])
+        l_model = np.array(
+            [
+                float(fp["l"]) * (want[1] - want[3]),
+                float(fp["l"]) * (want[2] - want[0]),
+                float(fp["kappa"]) * (want[0] - want[1] + want[2] - want[3]),
+            ]
         )
-        fw = b.fw[i]
-        fw["theta_hat"], fw["phi_hat"] = theta, phi
+        inertia = np.array([fp["I_xx"], fp["I_yy"], fp["I_zz"]], dtype=float)
+        lam, dt = float(fp["lambda_"]), float(fp["dt"])
+        bias_left = np.asarray(pp["gyro_bias"], dtype=float) - np.asarray(fw["gyro_bias_hat"])
+        rate_hat = bias_left + lam / (1.0 - lam) * dt * l_model / inertia  # (17)-(18) settled
+        gains = np.array([fp["k_q"], fp["k_q"], fp["k_r"]], dtype=float)
+        rate_cmd = rate_hat + l_model / (inertia * gains)  # (26) at rest: I k (w^c - w_hat) = l
+        # the ground station commands rates -k e_R; e_R = -delta for R_d = R exp(delta^)
+        delta = rate_cmd / np.array([op["k_att"], op["k_att"], op["k_yaw"]], dtype=float)
+        qw, qx, qy, qz = euler_to_quat(-float(delta[2]), theta, phi)  # R_d keeps the mission yaw
+
+        b.ps["pos"][i] = x0
+        b.ps["vel"][i] = v
+        b.ps["quat"][i] = (qw, qx, qy, qz)
+        b.ps["f"][i] = f
+        fw["theta_hat"], fw["phi_hat"], fw["psi_hat"] = theta, phi, -float(delta[2])
+        fw["rate_hat"] = rate_hat
+        fw["f_cmd"] = f_c
+        fw["l_model"] = l_model
+        fw["c_model"] = c_cmd
         fw["v_hat"] = v
-        fw["pos_hat"] = p0
+        fw["pos_hat"] = x0
         fw["t_update"] = 0.0
         fw["t_cmd"] = 0.0
         fw["cmd_c"] = c_cmd
+        fw["cmd_p"], fw["cmd_q"], fw["cmd_r"] = rate_cmd
         fw["cmd_mocap_ok"] = True
-        fw["z_meas"] = p0[2]
-        os = b.os[i]
+        fw["z_meas"] = x0[2]
         os["pos"], os["vel"] = p0, v
         os["quat"] = (qw, qx, qy, qz)
-        os["theta"], os["phi"] = theta, phi
+        os["theta"], os["phi"], os["psi"] = theta, phi, -float(delta[2])
         os["n_frames"] = 1000
-        os["t_frame"] = 0.0
+        os["t_frame"] = -lag  # its last frame was captured lag ago, at p0
         os["t_frame_rx"] = 0.0
         os["last_c"] = c_cmd
-        # integrators: the controller's thrust vector at zero error must be c_cmd along b3
-        op = b.op[i]
-        b3 = np.array(
-            [
-                2 * (qx * qz + qw * qy),
-                2 * (qy * qz - qw * qx),
-                1 - 2 * (qx * qx + qy * qy),
-            ]
-        )
+        # integrators: at zero tracking error the controller's thrust vector must be c_cmd along
+        # the current b3 and point along the desired b3_d = R exp(delta^) e3 = b3 + R (dy, -dx, 0)
+        R = np.empty((3, 3))
+        quat_to_R(qw, qx, qy, qz, R)
+        b3d = R[:, 2] + R[:, 0] * delta[1] - R[:, 1] * delta[0]
+        b3d /= np.linalg.norm(b3d)
+        acc = b3d * c_cmd / float(b3d @ R[:, 2])
         ff = float(op["drag_lin"]) * v + float(op["drag_quad"]) * v * np.abs(v)
-        need = c_cmd * b3 - ff - np.array([0.0, 0.0, float(op["g"])])
+        need = acc - ff - np.array([0.0, 0.0, float(op["g"])])
         ki = np.asarray(op["ki"], dtype=float)
         lim = float(op["i_limit"])
         os["integral"] = np.clip(np.where(ki > 0, need / np.where(ki > 0, ki, 1.0), 0.0), -lim, lim)
 
 
-def _trim(pp, v: np.ndarray) -> tuple[float, float, float, float]:
-    """Pitch, roll, produced c and the inflow thrust factor for unaccelerated flight at v."""
+def _trim(pp, v: np.ndarray) -> tuple[float, float, float, float, tuple[float, float]]:
+    """Pitch, roll, produced c, the inflow thrust factor and the body-frame airspeed (u, v) for
+    unaccelerated flight at v (yaw 0)."""
     g = float(pp["g"])
     theta = phi = 0.0
     c = g
     inflow = 1.0
+    ub = vb = 0.0
     for _ in range(50):
         # airspeed in the body frame at this attitude (yaw = 0)
         cth, sth, cph, sph = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
@@ -207,7 +248,7 @@ def _trim(pp, v: np.ndarray) -> tuple[float, float, float, float]:
         theta = math.atan2(need[0], math.hypot(need[1], need[2]))
         phi = math.atan2(-need[1], need[2])
         inflow = min(1.5, max(0.5, 1.0 - float(pp["inflow_gain"]) * wb))
-    return theta, phi, c, inflow
+    return theta, phi, c, inflow, (float(ub), float(vb))
 
 
 def recording(b: Batch, t_end: float, rec_every: int) -> np.ndarray:

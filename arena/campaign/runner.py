@@ -82,7 +82,9 @@ def _fault_fields(c: Campaign, case: Case) -> dict[str, float]:
     if f.trigger == "time":
         out.update(trigger=sim.AT_TIME, trigger_value=f.at, not_before=0.0)
     elif c.start_x(case) < f.at:
-        out.update(trigger=sim.X_CROSSES, trigger_value=f.at, not_before=c.lead_time)
+        # it starts behind the line (sim.prepare puts it a mocap latency's flight ahead of its
+        # mission start, where the ground station's delayed estimate is on the reference)
+        out.update(trigger=sim.X_CROSSES, trigger_value=f.at, not_before=0.0)
     else:
         # a vehicle that starts on the line (hover) has already crossed it; the simulator's
         # x >= at test would fire on whichever mm-sized wobble first reaches the line after
@@ -116,6 +118,14 @@ def trials_of(c: Campaign, ideal_too: bool = False) -> list[Trial]:
     return out
 
 
+def update_phase(seed: int, period: float) -> float:
+    """When the trial's first state update goes out, in [0, period): the ground station's 10 Hz
+    update clock runs on its own, so a fault meets it at a random point of its cycle -- and the
+    age of the last update at the cut (0-100 ms of drag-blind propagation) moves the outcome by
+    ~10 %. Drawn from the trial seed (a stream apart from draw_errors'), so it is deterministic."""
+    return float(np.random.default_rng([seed, 1]).uniform(0.0, period))
+
+
 def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]:
     """A prepared batch (steady flight at each trial's start) and its row layout."""
     trials = trials_of(c, ideal_too)
@@ -131,6 +141,7 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
         op = b.op[i]
         set_feedforward(op, v)
         op["update_period"] = 1.0 / lk.update_rate_hz
+        b.os[i]["t_next_update"] = update_phase(t.seed, 1.0 / lk.update_rate_hz)
         fp = b.fp[i]
         fp["zeta"] = fw.zeta
         fp["omega_n"] = fw.omega_n
