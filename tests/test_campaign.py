@@ -147,6 +147,31 @@ def test_hover_case_faults_at_lead_time_and_moving_cases_at_x0():
             assert abs(s["onset_pos"][0]) < 0.02
 
 
+def test_trials_start_in_steady_flight_with_the_full_error_model():
+    """sim.prepare puts each vehicle where a long flight would have it, so the fault meets steady
+    flight, not a start transient: with the paper campaign's error model (drag at the hubs,
+    thrust-factor errors, residual bias, noise), from hover to 8 m/s, the pitch stays within
+    0.5 deg of its trim and |v_z| under 0.5 cm/s until the fault. (Before the rate-estimate
+    offset, the hub moment and the mocap lag were settled, the 8 m/s vehicles swung 2.7 deg and
+    sank at 4.7 cm/s; with noise alone the hover wobbles ~0.15 deg.)"""
+    from arena import sim
+    from vehicle.rotation import quat_to_euler
+
+    c = spec.load(CAMPAIGNS / "paper_fig5.toml")
+    b, trials = runner.build(msgspec.structs.replace(c, ideal_too=False, trials=3))
+    dt = float(b.fp["dt"][0])
+    pitch0 = np.array([quat_to_euler(*q)[1] for q in b.ps["quat"]])
+    worst_pitch = worst_vz = 0.0
+    for k in range(1, 37):  # 0.45 s in 12.5 ms chunks, before the first onset (~0.49 s)
+        sim.advance(b, int(round(k * 0.0125 / dt)))
+        assert np.all(np.isnan(b.sim["t_onset"]))
+        pitch = np.array([quat_to_euler(*q)[1] for q in b.ps["quat"]])
+        worst_pitch = max(worst_pitch, float(np.abs(pitch - pitch0).max()))
+        worst_vz = max(worst_vz, float(np.abs(b.ps["vel"][:, 2]).max()))
+    assert math.degrees(worst_pitch) < 0.5
+    assert worst_vz < 0.005
+
+
 def test_progress_bar_reaches_100_percent():
     buf = io.StringIO()
     bar = command.ProgressBar("x", 8.0, stream=buf)
