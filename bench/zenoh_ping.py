@@ -124,7 +124,26 @@ def _fleet_priority() -> str:
     return realtime(RT_PRIORITY // 2)  # as the vehicle and the ground station, before the session
 
 
-def receiver(endpoint: str, mode: str, handler: str, n: int, ready, out) -> None:
+def _command_pub(session, key: str, express: bool):
+    """The fleet's command publisher (channels.transport.command_publisher), or the same QoS with
+    ``express`` (written inline by the putting thread instead of by Zenoh's tx task)."""
+    import zenoh
+
+    from channels import session as zs
+    from channels import transport as live
+
+    if not express:
+        return live.command_publisher(session, key)
+    return session.declare_publisher(
+        key,
+        encoding=zs.MSGPACK,
+        express=True,
+        priority=zenoh.Priority.REAL_TIME,
+        congestion_control=zenoh.CongestionControl.DROP,
+    )
+
+
+def receiver(endpoint: str, mode: str, handler: str, express: bool, n: int, ready, out) -> None:
     """The vehicle's side: decode each Command and record now - sent_ns (ns)."""
     import zenoh
 
@@ -140,7 +159,7 @@ def receiver(endpoint: str, mode: str, handler: str, n: int, ready, out) -> None
             import threading
 
             done = threading.Event()
-            echo = live.command_publisher(s, PONG)  # ping-pong (--rate 0): the sender waits
+            echo = _command_pub(s, PONG, express)  # ping-pong (--rate 0): the sender waits
 
             def on_cmd(sample) -> None:
                 payload = sample.payload.to_bytes()
@@ -180,7 +199,7 @@ def receiver(endpoint: str, mode: str, handler: str, n: int, ready, out) -> None
     out.put(("ok", lat[:n], sched))
 
 
-def sender(endpoint: str, mode: str, rate: float, n: int, warmup: int, out) -> None:
+def sender(endpoint: str, mode: str, express: bool, rate: float, n: int, warmup: int, out) -> None:
     """The ground station's side: Command with sent_ns = time.time_ns(), encoded, put."""
     from channels import messages
     from channels import session as zs
@@ -188,7 +207,7 @@ def sender(endpoint: str, mode: str, rate: float, n: int, warmup: int, out) -> N
 
     sched = _fleet_priority()
     with live.open_session(connect=[endpoint], mode=mode) as s:
-        pub = live.command_publisher(s, PING)
+        pub = _command_pub(s, PING, express)
         pingpong = rate <= 0
         # only a ping-pong listens to the echoes (an unread FIFO would block Zenoh's thread)
         echoes = zs.queue_subscriber(s, PONG, capacity=16) if pingpong else None
@@ -219,17 +238,21 @@ def sender(endpoint: str, mode: str, rate: float, n: int, warmup: int, out) -> N
     out.put(("sent", size, sched))
 
 
-def one_way(endpoint: str, mode: str, handler: str, rate: float, n: int, warmup: int) -> dict:
+def one_way(
+    endpoint: str, mode: str, handler: str, rate: float, n: int, warmup: int, express: bool = False
+) -> dict:
     """Run sender and receiver processes; the receiver's latencies (ms) after the warm-up."""
     ctx = mp.get_context("spawn")
     ready, out_rx, out_tx = ctx.Event(), ctx.Queue(), ctx.Queue()
-    rx = ctx.Process(target=receiver, args=(endpoint, mode, handler, warmup + n, ready, out_rx))
+    rx = ctx.Process(
+        target=receiver, args=(endpoint, mode, handler, express, warmup + n, ready, out_rx)
+    )
     rx.start()
     tx = None
     try:
         if not ready.wait(60):
             raise SystemExit("receiver did not start")
-        tx = ctx.Process(target=sender, args=(endpoint, mode, rate, n, warmup, out_tx))
+        tx = ctx.Process(target=sender, args=(endpoint, mode, express, rate, n, warmup, out_tx))
         tx.start()
         status, size, tx_sched = out_tx.get(timeout=600)
         if status != "sent":
@@ -269,6 +292,9 @@ def main(argv: list[str] | None = None) -> None:
         help="--router process under SCHED_FIFO (chrt), as `arena router` runs",
     )
     ap.add_argument("--one-way", action="store_true", help="as the fleet's command channel")
+    ap.add_argument(
+        "--express-cmd", action="store_true", help="--one-way: express publishers (not the fleet's)"
+    )
     ap.add_argument("--rate", type=float, default=60.0, help="--one-way: Hz (0: back to back)")
     ap.add_argument(
         "--handler",
@@ -305,7 +331,8 @@ def main(argv: list[str] | None = None) -> None:
             if args.rate <= 0:
                 handlers = ("callback",)  # only the callback receiver echoes
             results = {
-                h: one_way(endpoint, args.mode, h, args.rate, args.n, args.warmup) for h in handlers
+                h: one_way(endpoint, args.mode, h, args.rate, args.n, args.warmup, args.express_cmd)
+                for h in handlers
             }
         finally:
             if stop is not None:
@@ -316,7 +343,8 @@ def main(argv: list[str] | None = None) -> None:
         first = next(iter(results.values()))
         print(
             f"zenoh one-way, as the command channel: {first['size']} B Command, "
-            f"{args.rate:g} Hz, {args.mode} sessions, router {args.router}"
+            f"{args.rate:g} Hz, {args.mode} sessions, express={args.express_cmd}, "
+            f"router {args.router}"
             f"{' SCHED_FIFO' if args.router_rt else ''}, "
             f"scheduling sender/receiver: {' / '.join(first['sched'])}; "
             f"load average {os.getloadavg()[0]:.2f}"
