@@ -125,22 +125,11 @@ def _fleet_priority() -> str:
 
 
 def _command_pub(session, key: str, express: bool):
-    """The fleet's command publisher (channels.transport.command_publisher), or the same QoS with
-    ``express`` (written inline by the putting thread instead of by Zenoh's tx task)."""
-    import zenoh
-
-    from channels import session as zs
+    """The fleet's command publisher, or the same QoS with ``express`` (written inline by the
+    putting thread instead of by Zenoh's tx task)."""
     from channels import transport as live
 
-    if not express:
-        return live.command_publisher(session, key)
-    return session.declare_publisher(
-        key,
-        encoding=zs.MSGPACK,
-        express=True,
-        priority=zenoh.Priority.REAL_TIME,
-        congestion_control=zenoh.CongestionControl.DROP,
-    )
+    return live.command_publisher(session, key, express=express)
 
 
 def receiver(endpoint: str, mode: str, handler: str, express: bool, n: int, ready, out) -> None:

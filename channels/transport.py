@@ -219,14 +219,15 @@ def alive_key(arena: str, vid: str, role: str = "vehicle") -> str:
     return keys.alive(arena, role, vid)
 
 
-def command_publisher(session, key: str):
+def command_publisher(session, key: str, express: bool = False):
     """Command channel: real-time priority, dropped (never queued) on congestion.
 
-    Not ``express``: measured here, an express put costs the calling Python thread 80-170 us (the
-    write happens inline) against ~10 us for a queued one, and the one-way latency of the two is
-    the same over loopback (bench/zenoh_ping.py --command [--no-express]: p50 0.05-0.06 ms), since
-    Zenoh's tx task sends a batch as soon as it is woken. With 50 vehicles at 60 Hz the ground
-    station spends a whole core in express puts.
+    Not ``express`` (the argument is for benchmarks): measured here, an express put costs the
+    calling Python thread 80-170 us (the write happens inline) against ~10 us for a queued one,
+    and the one-way latency of the two is the same over loopback (bench/zenoh_ping.py --one-way
+    [--express-cmd]: p50 0.29 / 0.30 ms in a ping-pong, 0.60 / 0.77 ms at 60 Hz), since Zenoh's tx
+    task sends a batch as soon as it is woken. With 50 vehicles at 60 Hz the ground station would
+    spend a whole core in express puts.
     """
     import zenoh
 
@@ -235,7 +236,7 @@ def command_publisher(session, key: str):
     return session.declare_publisher(
         key,
         encoding=zs.MSGPACK,
-        express=False,
+        express=express,
         priority=zenoh.Priority.REAL_TIME,
         congestion_control=zenoh.CongestionControl.DROP,
     )
