@@ -20,10 +20,10 @@ Timing (ARCHITECTURE.md, "Time"):
   vehicle process stamps its TruthBatch on its own clock; the service maps that clock onto its own
   monotonic one with :class:`ClockMap` (the least arrival-minus-truth-time seen lately, the arrival
   taken in the subscriber's callback, not when the frame loop gets round to it). The stamp is then
-  early by no more than the truth's quickest delivery, tens of microseconds on one host, where the
-  loop time was 0-8 ms late and jittered with the phase between the two 200 Hz clocks. A truth
-  measured in two frames (its next one not yet arrived) carries the same stamp in both, so the
-  ground station's estimator sees the true time between two measured poses.
+  late by the truth's quickest delivery (the least of many, a fraction of a millisecond on one
+  host) and steady, where the loop time was 0-8 ms late and jittered with the phase between the
+  two 200 Hz clocks. A truth measured in two frames (its next one not yet arrived) carries the
+  same stamp in both, so the ground station's estimator sees the true time between two poses.
 """
 
 from __future__ import annotations
@@ -54,10 +54,10 @@ class ClockMap:
 
     Every truth gives ``arrival - t``: the clock offset plus that message's delivery delay (>= 0).
     The least of them over the last one to two :data:`CLOCK_WINDOW` s is the offset plus the
-    quickest delivery, so a stamp ``t + offset`` is never later than the truth's arrival and
-    early by no more than that quickest delivery. Windowed rather than all-time, so the map follows
-    a vehicle process that re-anchors its schedule after a stall (its world paused: its clock
-    falls behind ours) and a drifting clock on another host, within 1-2 s.
+    quickest delivery, so a stamp ``t + offset`` is never later than the truth's arrival, and
+    later than the time ``t`` stands for by just that quickest delivery. Windowed rather than
+    all-time, so the map follows a vehicle process that re-anchors its schedule after a stall (its
+    world paused: its clock falls behind ours) and a drifting clock on another host, within 1-2 s.
     """
 
     __slots__ = ("offset", "_cur", "_prev", "_t_rotate", "_t_last")
