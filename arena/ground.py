@@ -441,7 +441,7 @@ def run(
                 except msg.RejectedMessage:
                     rejected += 1
                     continue
-                t_cap = pb.t
+                t_caps = msg.capture_times(pb)  # when each row's truth was valid
                 rows = pb.rows
                 for j, vid in enumerate(pb.ids):
                     tr = tracks.get(vid)
@@ -449,7 +449,7 @@ def run(
                         continue
                     f = frames[n]
                     f[0] = tr.index
-                    f[1] = t_cap
+                    f[1] = t_caps[j]
                     f[2:9] = rows[j]
                     n += 1
                     if n >= len(frames):

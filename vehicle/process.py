@@ -656,13 +656,14 @@ def run(
                 else:
                     live_i = np.flatnonzero(alive)
                     rows, bids = truth_buf[live_i].tolist(), [ids[i] for i in live_i]
+                t_state = steps * DT  # the rows are the state at the end of this step
                 if bids:
-                    batch_pub.put(encode(TruthBatch(seq=batch_seq, t=t, ids=bids, rows=rows)))
+                    batch_pub.put(encode(TruthBatch(seq=batch_seq, t=t_state, ids=bids, rows=rows)))
                 for i in legacy:  # the per-vehicle keys, for whoever listens to them
                     if alive[i]:
                         h = hosted[i]
                         h.truth_seq += 1
-                        truth_pubs[i].put(encode(truth(h, truth_buf[i].tolist(), t)))
+                        truth_pubs[i].put(encode(truth(h, truth_buf[i].tolist(), t_state)))
             if uncalibrated and steps % TRUTH_EVERY == 0:
                 # the power-on calibration is over: from now on the gyro reads its residual bias
                 for i in [j for j in uncalibrated if fw["poweron_cal_done"][j]]:
