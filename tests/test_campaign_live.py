@@ -32,15 +32,14 @@ duration = 5.0
 lead_time = 0.5
 height = 1.5
 
-# not the ideal vehicle: Hummingbird drag, motor lag, gyro noise and a residual gyro bias drawn
-# per trial (campaigns/paper_fig5.toml's values), flown by the live vehicle processes with the
-# simulator's own per-trial draws. Thrust-factor errors and the hub height are left out: the
-# simulator's prepared steady flight (arena.sim.prepare) does not trim for them, so its trials
-# start with a transient the live run-up does not have (vz up to 1.2 cm/s at the onset), which
-# is a difference of the simulator's start, not of the transport (README "Live campaigns").
+# not the ideal vehicle: campaigns/paper_fig5.toml's Hummingbird error model (drag at the hubs,
+# motor lag, gyro noise, residual gyro bias and thrust-factor errors drawn per trial), flown by
+# the live vehicle processes with the simulator's own per-trial draws.
 [vehicle]
 gyro_bias_sigma = 0.005236
+thrust_factor_sigma = 0.01
 rotor_drag = 0.4467
+hub_height = 0.05
 frame_drag_xy = 0.01
 frame_drag_z = 0.02
 motor_tau = 0.005
@@ -185,7 +184,9 @@ def test_live_campaign_end_to_end_agrees_with_the_simulator(tmp_path, capsys, mo
     for a, b in zip(sim_rows, live_rows, strict=True):
         assert [float(a[k]) for k in drawn] == pytest.approx([float(b[k]) for k in drawn])
         assert float(b["gyro_bias_q"]) != 0.0
-    assert {r["outcome"] for r in live_rows} == {"landed"}
+    # every trial landed through the fail-safe (the thrust-factor draws decide whether it settled
+    # before the floor: landed, or reached it in the last few cm of the crash landing)
+    assert {r["outcome"] for r in live_rows} <= {"landed", "floor_in_landing"}
     for r in live_rows:
         assert r["gate_reason"] == "passed"
         assert 1.9 < float(r["time_emergency_hover"]) < 2.1

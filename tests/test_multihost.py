@@ -63,17 +63,6 @@ while True:
           flush=True)
 """
 
-ROUTER = r"""
-import signal, sys, threading
-from channels import session
-stop = threading.Event()
-signal.signal(signal.SIGTERM, lambda *_: stop.set())
-s = session.open_session("router", listen=[sys.argv[1]], connect=sys.argv[2:])
-stop.wait()
-s.close()
-"""
-
-
 class Hosts:
     """Two namespaces, a veth between them, and the processes started in each."""
 
@@ -183,9 +172,10 @@ class Probe:
 def _start_fleet(h: Hosts, n: int, port: int) -> Probe:
     gs_ep = f"tcp/{h.ip_gs}:{port}"
     air_ep = f"tcp/127.0.0.1:{port + 1}"
-    h.start(h.gs, "router_gs", [PY, "-c", ROUTER, gs_ep])
+    h.start(h.gs, "router_gs", [*ARENA, "router", "--listen", gs_ep])
     time.sleep(0.5)
-    h.start(h.air, "router_air", [PY, "-c", ROUTER, air_ep, gs_ep])
+    # one router per host, linked as a user would link them (arena router --connect)
+    h.start(h.air, "router_air", [*ARENA, "router", "--listen", air_ep, "--connect", gs_ep])
     time.sleep(0.5)
     common = ["--arena", "fma"]
     # the ground station reaches its router through the namespace's own address on the veth side

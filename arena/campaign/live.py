@@ -55,7 +55,7 @@ Faults (arena.faults kinds)
     lead_time, as in the simulator. ``corrupt_theta_deg`` / ``corrupt_speed`` cannot be applied
     live (no API writes the onboard estimate) and are refused with a one-line error.
     The onset (t_onset) is when the fault took effect: for mocap faults the capture time of the
-    first missing frame (the mocap service applies faults at its 20 Hz poll, 0-50 ms after the
+    first missing frame (the mocap service applies faults at its next frame, <= 5 ms after the
     event), for link faults the moment our publisher went down. As in the simulator, the ground
     station lands a vehicle whose telemetry has been silent ``DATA_SILENCE`` s (Sec. III).
 
@@ -1114,32 +1114,20 @@ def run(
 # see bench/bench_live_campaign.py; README "Live campaigns"):
 #   * the 60 Hz command phase: the emergency starts on the first command with the flag down, a
 #     uniform 0-16.7 ms after the mocap timeout (the simulator's phase is the same every trial);
-#   * mocap timing: the mocap service applies a fault at its 20 Hz fault poll (0-50 ms after the
-#     event, hence t_onset), frames leave it 0-5 ms after the truth they measure, and the ground
-#     loop runs every 2 ms;
+#   * mocap timing: the mocap service applies a fault at its next frame (<= 5 ms after the event,
+#     hence t_onset) and stamps each pose with the time its truth was valid; the ground loop runs
+#     every 2 ms;
 #   * OS scheduling: on a loaded 2-core host the 800 Hz vehicle loop runs late (counted in
 #     late_steps) and catches up in bursts; commands and updates then arrive bunched;
-#   * the trial's start: live, the vehicle comes off a 2 s run-up, not out of exact steady flight.
+#   * the trial's start: live, the vehicle comes off a 2 s run-up; the simulator starts in
+#     settled steady flight (arena.sim.prepare), which the run-up reaches.
 # The firmware's own timers (hover 2 s, crash landing from the last height) run on the vehicle's
 # clock and agree to a few steps.
-#   * mocap timing: the mocap service stamps a frame with its own loop time, but measures the
-#     latest truth, 0-8 ms old (std 0.3-2.4 ms measured): at 1 m/s, mm of timing noise per frame
-#     that the offboard alpha-beta filter turns into cm/s of velocity-estimate error at the
-#     handover, so speed_after_hover from 1 m/s runs 0.01-0.07 m/s above the simulator's.
-# They hold for the ideal vehicle and for a vehicle with an error model (tests/test_campaign_live
-# TINY: Hummingbird drag, 5 ms motor lag, gyro noise, 0.3 deg/s residual gyro bias drawn per
-# trial; 3 runs, worst |live - sim|: speed_after_hover 0.033, impact_speed 0.024, onset_speed
-# 0.018, max_drift 0.038, climb_in_hover 0.004 m, time_to_floor / time_offboard 0.004 s after the
-# expected +0.03 s). They do NOT hold with thrust-factor errors or a hub height: the simulator's
-# prepared steady flight (arena.sim.prepare) trims for neither (its collective ignores mean gamma),
-# so its trials reach the onset still in a transient (vz up to 1.2 cm/s, against 0.1 cm/s without
-# them) that the live run-up has long settled; with campaigns/paper_fig5.toml's full [vehicle]
-# the climbs then differ by 2-3 cm, the impact speeds of trials that fall the last few cm after
-# the crash landing by up to 0.15 m/s, and speed_after_hover from 1 m/s by up to 0.10 m/s.
-# That is the simulator's start, not the transport (the same file with lead_time 2.5 s, the
-# transient decayed before the onset, gives simulated climbs within 0.015 m of the live ones
-# trial by trial, impact speeds within 0.04 m/s in 5 trials of 6, 0.12 in the sixth); the
-# tolerances are not widened for it.
+# They hold for the ideal vehicle and for campaigns/paper_fig5.toml's full error model
+# (campaigns/live_smoke.toml, tests/test_campaign_live TINY; 2 live runs, one of them on a loaded
+# host, worst |live - sim|: speed_after_hover 0.038 m/s (live runs 0.01-0.04 high from 1 m/s),
+# impact_speed 0.018 m/s, max_drift 0.047 m, climb_in_hover 0.0035 m, time_to_floor 0.005 s and
+# time_offboard 0.006 s after the expected +0.03 s, t_onset 0.025 s).
 TOLERANCE: dict[str, float] = {
     "speed_after_hover": 0.08,  # m/s
     "impact_speed": 0.05,  # m/s
