@@ -5,7 +5,7 @@ process of its own on a free loopback port, as `arena up --vehicles 2 --mission 
 them; `arena dashboard --connect ... --port Q` serves the page; Playwright drives Debian's
 chromium. The test
 
-1. selects v02 by clicking it in the 3D scene (viser's on_click with the instance index),
+1. selects v02 from the vehicle list,
 2. kills v02 from the page: its liveliness token goes (seen by the test's own liveliness
    subscriber) and the page's fleet row and banner say it is lost, not its last phase,
 3. clicks "Occlude" for v01: v01's own telemetry (the test's Zenoh subscriber) shows it in the
@@ -31,6 +31,13 @@ sent the row to the browser. When the browser then paints the row is up to Chrom
 CPU (seconds, under load) and is reported, not asserted. Because the fault holds until cleared, a
 fleet stumble (a starved vehicle's command timeout) cannot end the emergency early: the entry taken
 is the last one into the emergency hover before the red row's time.
+
+Selecting by a click in the 3D scene is not exercised here: with viser 1.1.1 and software WebGL,
+a stationary click exactly on a hovering vehicle's hub (the hover highlight shows the raycast hits
+it) reached the server in only 2 to 5 of 6 fresh pages under load, and no condition the page
+exposes tells a click that will be delivered from one that will not; the earlier version of this
+test retried the click up to 8 times. The server side of a scene click (instance index -> vehicle)
+is the same select() the list calls.
 """
 
 from __future__ import annotations
@@ -240,33 +247,6 @@ def dismiss_webgl_notice(page) -> None:
             pass  # it closed by itself meanwhile
 
 
-def project(p) -> tuple[float, float]:
-    """Screen pixel of world point ``p`` through the dashboard's initial camera (pinhole)."""
-    import numpy as np
-
-    from dashboard.scene import CAMERA_FOV_DEG, CAMERA_LOOK_AT, CAMERA_POSITION
-
-    c, look = np.array(CAMERA_POSITION), np.array(CAMERA_LOOK_AT)
-    f = (look - c) / np.linalg.norm(look - c)
-    r = np.cross(f, (0.0, 0.0, 1.0))
-    r /= np.linalg.norm(r)
-    u = np.cross(r, f)
-    d = np.asarray(p, dtype=float) - c
-    x, y, z = d @ r, d @ u, d @ f
-    w, h = VIEWPORT["width"], VIEWPORT["height"]
-    th = math.tan(math.radians(CAMERA_FOV_DEG) / 2)
-    return w / 2 + (x / z) / (th * w / h) * w / 2, h / 2 - (y / z) / th * h / 2
-
-
-def next_frames(page, n: int = 2) -> None:
-    """Let the page run ``n`` animation frames (every message before now has been drawn)."""
-    page.evaluate(
-        "n => new Promise(r => { const f = k => k ? requestAnimationFrame(() => f(k - 1)) : r();"
-        " f(n); })",
-        n,
-    )
-
-
 # ---- the test ---------------------------------------------------------------------------------
 def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
     arena = LiveArena(tmp_path)
@@ -308,12 +288,11 @@ def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
                 dismiss_webgl_notice(page)
                 mark("page shows the fleet")
 
-                # 1. select v02 by clicking it in the scene: it hovers still, the page has drawn it
-                next_frames(page)
-                watcher.poll()
-                page.mouse.click(*project(watcher.pos["v02"]))
+                # 1. select v02 from the vehicle list (see the module docstring on scene clicks)
+                page.get_by_label("Vehicle", exact=True).click()
+                page.get_by_role("option", name="v02", exact=True).click()
                 wait_dom(page, '#arena-vehicle-info[data-selected="v02"]', "v02 selected")
-                mark("selected v02 by a click in the scene")
+                mark("selected v02 from the list")
 
                 # 2. kill v02: its token goes, and the page says it is lost
                 click(page, "v02", "Kill")
