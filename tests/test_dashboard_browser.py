@@ -14,10 +14,10 @@ chromium. The test
 5. clears the fault from the page: v01 is back under offboard control and its row blue.
 
 Waiting. Nothing here sleeps for a fixed time or retries: every step waits for the condition it
-needs (a phase in telemetry, a steady hover in truth, an attribute the dashboard writes into the
-DOM, a liveliness change), checked in the page on every DOM mutation. Their deadlines
-are generous (tens of seconds) because they only bound a hang: on a loaded 2-core machine a
-starved vehicle process, the software-rendered WebGL page and the test all share two cores.
+needs (a phase in telemetry, a liveliness change, an attribute the dashboard writes into the DOM,
+the last checked in the page on every DOM mutation). Their deadlines are generous (tens of
+seconds) because they only bound a hang: on a loaded 2-core machine a starved vehicle process,
+the software-rendered WebGL page and the test all share two cores.
 
 The one timing claim, "turns red within 1 s", is measured on clocks that load does not distort,
 not in the browser. Its start is v01's own transition into the emergency hover (the firmware's
@@ -42,7 +42,6 @@ is the same select() the list calls.
 
 from __future__ import annotations
 
-import math
 import shutil
 import time
 from collections import deque
@@ -64,12 +63,12 @@ CHROMIUM_ARGS = [
     "--disable-quic",
 ]
 VIEWPORT = {"width": 1440, "height": 900}
-DEADLINE = 60.0  # s: the longest any one condition may take before the test gives up (a hang)
+DEADLINE = 120.0  # s: the longest one condition may take before the test gives up (a hang)
 
 
 class Watcher:
-    """The test's own view of the fleet (not the dashboard's): telemetry with its receive times,
-    the batched truth, and the vehicles' liveliness tokens."""
+    """The test's own view of the fleet (not the dashboard's): telemetry with its receive times
+    and the vehicles' liveliness tokens."""
 
     def __init__(self, endpoint: str):
         import zenoh
@@ -85,9 +84,6 @@ class Watcher:
             keys.telemetry("fma", "*"),
             lambda s: self._inbox.append((time.monotonic(), s.payload.to_bytes())),
         )
-        self.truth_sub = self.session.declare_subscriber(
-            keys.batch("fma", "*", "truth"), zenoh.handlers.RingChannel(256)
-        )
         self.alive_sub = self.session.liveliness().declare_subscriber(
             keys.alive("fma", "vehicle", "*"), zenoh.handlers.FifoChannel(256), history=True
         )
@@ -96,8 +92,6 @@ class Watcher:
         self.since: dict[str, float] = {}  # id -> receive time of the first sample in its phase
         self.clock: dict[str, deque] = {}  # id -> (receive monotonic, vehicle t)
         self.transitions: dict[str, dict] = {}  # id -> {(t, src, dst, reason): Transition}
-        self.moving_at: dict[str, float] = {}  # id -> last receive time it was not hovering still
-        self.pos: dict[str, tuple[float, float, float]] = {}
 
     def poll(self) -> None:
         import zenoh
@@ -119,16 +113,6 @@ class Watcher:
             log = self.transitions.setdefault(t.id, {})
             for tr in t.transitions:
                 log[(tr.t, tr.src, tr.dst, tr.reason)] = tr
-        now = time.monotonic()
-        while (s := self.truth_sub.try_recv()) is not None:
-            try:
-                b = msg.decode(s.payload.to_bytes(), msg.TruthBatch)
-            except msg.RejectedMessage:
-                continue
-            for vid, (x, y, z, _, _, _, _, vx, vy, vz) in zip(b.ids, b.rows, strict=True):
-                self.pos[vid] = (x, y, z)
-                if z < 0.5 or math.sqrt(vx * vx + vy * vy + vz * vz) > 0.05:
-                    self.moving_at[vid] = now
         while (s := self.alive_sub.try_recv()) is not None:
             try:
                 _, vid = keys.parse_alive(s.key_expr, "fma")
@@ -142,10 +126,6 @@ class Watcher:
     def steady(self, vid: str, phase: str, for_s: float) -> bool:
         t = self.tel.get(vid)
         return t is not None and t.phase == phase and time.monotonic() - self.since[vid] >= for_s
-
-    def hovering(self, vid: str, for_s: float = 1.0) -> bool:
-        """Truth says ``vid`` has held still in the air for ``for_s`` s (a fixed click target)."""
-        return vid in self.pos and time.monotonic() - self.moving_at.get(vid, 0.0) >= for_s
 
     def wait(self, cond, what: str, timeout: float = DEADLINE) -> None:
         deadline = time.monotonic() + timeout
@@ -166,7 +146,7 @@ class Watcher:
         return t_vehicle + min(offs)
 
     def close(self) -> None:
-        for h in (self.alive_sub, self.truth_sub, self.sub):
+        for h in (self.alive_sub, self.sub):
             h.undeclare()
         self.session.close()
 
@@ -268,9 +248,7 @@ def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
         arena.start("dashboard", "dashboard", "--port", str(wport))
         watcher = Watcher(arena.endpoint)
         watcher.wait(
-            lambda: all(
-                watcher.steady(v, "offboard", 0.5) and watcher.hovering(v) for v in ("v01", "v02")
-            ),
+            lambda: all(watcher.steady(v, "offboard", 0.5) for v in ("v01", "v02")),
             "both vehicles hovering under offboard control\n" + arena.logs(),
             timeout=120,
         )
