@@ -63,6 +63,7 @@ while True:
           flush=True)
 """
 
+
 class Hosts:
     """Two namespaces, a veth between them, and the processes started in each."""
 
