@@ -190,11 +190,20 @@ def cmd_mocap(args) -> int:
 
     if not 1.0 <= args.rate <= 2000.0:
         raise _usage(f"--rate must be in 1..2000 Hz, got {args.rate}")
+    model = _model(args.model) if args.model else None
+    if model is not None:
+        print(
+            f"arena mocap: noise {model.mocap_pos_noise:g} m, {model.mocap_att_noise_deg:g} deg"
+            " (--model)",
+            file=sys.stderr,
+            flush=True,
+        )
     return service.run(
         _endpoints(args.connect, "connect"),
         _arena_name(args.arena),
         rate_hz=args.rate,
         duration=args.duration,
+        model=model,
     )
 
 
@@ -450,6 +459,7 @@ def register(sub) -> None:
     p = sub.add_parser("mocap", help="run the motion-capture service (200 Hz poses)")
     p.add_argument("--rate", type=float, default=200.0, help="frames per second")
     p.add_argument("--duration", type=float, default=0.0)
+    _model_option(p)
     _common(p)
     p.set_defaults(func=cmd_mocap)
 

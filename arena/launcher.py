@@ -131,14 +131,13 @@ def plan(
 
     ``model`` (the ``--model`` items, FILE.toml or KEY=VALUE) goes to every child that uses the
     error model: the vehicles fly it (with ``--seed`` for their draws), the ground station feeds
-    its drag forward. (The mocap service measures with its own default noise: `arena mocap` does
-    not take a model yet.)"""
+    its drag forward, the mocap service measures with its noise."""
     ep = f"tcp/127.0.0.1:{port}"
     common = ["--connect", ep, "--arena", arena]
     models = [a for item in model or [] for a in ("--model", item)]
     kids = [
         Child("router", arena_argv("router", "--listen", ep)),
-        Child("mocap", arena_argv("mocap", *common)),
+        Child("mocap", arena_argv("mocap", *models, *common)),
         Child(
             "offboard",
             arena_argv("offboard", "--mission", mission, "--speed", str(speed), *models, *common),

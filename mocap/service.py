@@ -100,9 +100,10 @@ def measure_all(ms, mp, pos, quat, have, out, seen) -> None:
 class Fleet:
     """Per-vehicle mocap records, grown as vehicles appear (``ids`` in order of appearance)."""
 
-    def __init__(self, capacity: int = 16):
+    def __init__(self, capacity: int = 16, model=None):
         self.ids: list[str] = []
         self.index: dict[str, int] = {}
+        self.model = model  # arena.campaign.spec.Vehicle: its mocap noise; None = MOCAP_PARAMS'
         self._alloc(capacity)
 
     def _alloc(self, cap: int) -> None:
@@ -134,6 +135,10 @@ class Fleet:
             self.ids.append(vid)
             self.index[vid] = i
             self.ms["rng"][i] = seed_state(zlib.crc32(vid.encode()) & 0x7FFFFFFF, 2)
+            if self.model is not None:
+                from arena.errormodel import set_mocap
+
+                set_mocap(self.mp[i], self.model)
         return i
 
 
@@ -153,13 +158,17 @@ def run(
     duration: float = 0.0,
     listen=None,
     log=sys.stderr,
+    model=None,
 ) -> int:
+    """Serve poses until stopped. ``model`` (an arena.campaign.spec.Vehicle, `arena mocap
+    --model`) sets the measurement noise, as the simulator takes it from a campaign's [vehicle];
+    None keeps MOCAP_PARAMS' 0.1 mm / 0.1 deg (Sec. II-C)."""
     import zenoh
 
     from arena.faults import FaultBoard
     from channels import transport as live
 
-    fleet = Fleet()
+    fleet = Fleet(model=model)
     measure_all(fleet.ms, fleet.mp, fleet.pos, fleet.quat, fleet.have, fleet.out, fleet.seen)
     realtime(RT_PRIORITY // 2)  # as the vehicles (vehicle.process.realtime), Zenoh's threads too
     session = live.open_session(connect=connect, listen=listen)

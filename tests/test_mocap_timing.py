@@ -280,3 +280,37 @@ def test_batch_capture_times_are_validated_and_optional() -> None:
     b = msg.decode(old, msg.MocapBatch)
     assert b.ts == [] and msg.capture_times(b) == [1.0, 1.0]
     assert msg.capture_times(good) == [0.99, 0.995]
+
+
+@pytest.mark.parametrize(
+    ("model", "sigma"),
+    [((), 1e-4), (("--model", "mocap_pos_noise=0.01", "--model", "mocap_att_noise_deg=0"), 0.01)],
+    ids=["default", "model"],
+)
+def test_mocap_measures_with_the_model_noise(tmp_path, model, sigma) -> None:
+    """`arena mocap --model` measures with the error model's noise, as the simulator takes it from
+    a campaign's [vehicle] (what `arena up --model` and live campaigns pass it); without a model,
+    Sec. II-C's 0.1 mm. The spread of x over ~300 frames of a vehicle held still is the noise
+    (standard error of a sample sigma over 300 frames: 4 %; tolerance 25 %)."""
+    a = LiveArena(tmp_path, arena=ARENA)
+    session = None
+    try:
+        a.start_router()
+        a.start("mocap", "mocap", *model)
+        session = live.open_session(connect=[a.endpoint])
+        sub = _frames(session)
+        with FakeVehicle(session, period=0.005):
+            xs = []
+            while len(xs) < 300:
+                _, f = _next_frame(sub)
+                x = _rows(f).get("v01")
+                if x is not None:
+                    xs.append(x)
+        mean = sum(xs) / len(xs)
+        spread = math.sqrt(sum((x - mean) ** 2 for x in xs) / (len(xs) - 1))
+        assert spread == pytest.approx(sigma, rel=0.25)
+        assert abs(mean) < 5 * sigma
+    finally:
+        if session is not None:
+            session.close()
+        a.close()

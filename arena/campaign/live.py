@@ -90,9 +90,10 @@ The vehicle model
     calibration is over. The ground station feeds the trial's drag forward
     (Vehicle.feedforward(), as the simulator). The [firmware] parameters are passed through
     (``firmware_params``), with the stationary-hover gyro recalibration off (the line-up hover
-    would recalibrate, the simulator's trials never do). The mocap service measures with its
-    own default noise (``LIVE_MOCAP_NOISE``, 0.1 mm, 0.1 deg; it takes no model yet): a
-    campaign with other mocap noise is flown with a warning.
+    would recalibrate, the simulator's trials never do). The mocap service measures with the
+    campaign [vehicle]'s mocap noise (``mocap_noise``, passed as `arena mocap --model`); it is
+    one service for all trials, so ``ideal`` twins (exact mocap in the simulator) are flown with
+    a warning when that noise is not zero.
     With ``--connect`` the campaign still flies its own vehicle processes (above), with this
     model; the existing fleet's vehicles, and whatever model they were started with, take no
     part.
@@ -121,8 +122,11 @@ import numpy as np
 from arena.campaign.runner import Trial, trials_of
 from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Vehicle
 
-# (m, deg): what the live mocap service measures with, its default MOCAP_PARAMS
-LIVE_MOCAP_NOISE = (1e-4, 0.1)
+
+def mocap_noise(c: Campaign) -> tuple[float, float]:
+    """(m, deg): what the campaign's live mocap service measures with, its [vehicle]'s noise."""
+    return c.vehicle.mocap_pos_noise, c.vehicle.mocap_att_noise_deg
+
 
 RUNUP = 2.0  # s of line flight before trial time 0 (the simulator starts in steady flight)
 X_LIMIT = 4.5  # m: the run-up starts inside this
@@ -293,15 +297,16 @@ def check_campaign(c: Campaign) -> list[str]:
             )
     notes = []
     flown = [("model", c.vehicle)] + ([("ideal", IDEAL_VEHICLE)] if c.ideal_too else [])
+    noise = mocap_noise(c)
     other = [
         f"{name} trials {v.mocap_pos_noise:g} m, {v.mocap_att_noise_deg:g} deg"
         for name, v in flown
-        if (v.mocap_pos_noise, v.mocap_att_noise_deg) != LIVE_MOCAP_NOISE
+        if (v.mocap_pos_noise, v.mocap_att_noise_deg) != noise
     ]
     if other:
         notes.append(
-            f"the live mocap service measures with its default noise ({LIVE_MOCAP_NOISE[0]:g} m, "
-            f"{LIVE_MOCAP_NOISE[1]:g} deg), not the mocap noise the simulator gives them ("
+            f"the live mocap service measures every trial with the [vehicle] noise ({noise[0]:g}"
+            f" m, {noise[1]:g} deg), not the mocap noise the simulator gives them ("
             + "; ".join(other)
             + "); the plant error model is flown as given"
         )
@@ -991,7 +996,10 @@ def run(
                 ) from None
             raise
         ep = ",".join(endpoints)
-        procs.start("mocap", [*ARENA, "mocap", "--connect", ep, "--arena", arena])
+        pos_noise, att_noise = mocap_noise(c)
+        noise = ["--model", f"mocap_pos_noise={pos_noise!r}"]
+        noise += ["--model", f"mocap_att_noise_deg={att_noise!r}"]
+        procs.start("mocap", [*ARENA, "mocap", *noise, "--connect", ep, "--arena", arena])
         fleet = Fleet(c, session, arena)
         fwp = firmware_params(c)
         todo = list(trials)
@@ -1094,7 +1102,7 @@ def run(
         # vehicles, and whatever model they were started with, take no part)
         "vehicle_model": "each trial's: [vehicle] (ideal trials: the ideal vehicle) with the "
         "simulator's draws of gyro bias and thrust factors for its seed",
-        "mocap_noise": {"pos_m": LIVE_MOCAP_NOISE[0], "att_deg": LIVE_MOCAP_NOISE[1]},
+        "mocap_noise": dict(zip(("pos_m", "att_deg"), mocap_noise(c), strict=True)),
         "notes": notes,
     }
     return LiveResult(
