@@ -26,9 +26,7 @@ offboard --model`: Vehicle.feedforward() of the model the fleet flies), as the s
 
 from __future__ import annotations
 
-import gc
 import math
-import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -37,6 +35,7 @@ import numpy as np
 
 from arena import missions
 from arena import offboard as ob
+from arena.lifecycle import SignalStop, freeze_gc, undeclare_quietly
 from channels import messages as msg
 from channels.pacing import Pacer
 from vehicle.jit import jit
@@ -384,16 +383,8 @@ def run(
                 reset_link(pub.link)
                 set_link(pub.link, **faults.table.link_state(tr.vid, ch))
 
-    stop = {"flag": False}
-
-    def _on_signal(signum, frame):
-        stop["flag"] = True
-
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    # numba and zenoh leave ~10^5 long-lived objects: a full collection of them takes 20-50 ms,
-    # longer than the vehicles' command timeout. Freeze them so the GC never walks them again.
-    gc.collect()
-    gc.freeze()
+    stop = SignalStop()
+    freeze_gc()
     realtime(RT_PRIORITY // 2)  # below the vehicles' 800 Hz loops
     pacer = Pacer(0.002)
     n_cmd = n_upd = rejected = 0
@@ -404,7 +395,7 @@ def run(
         flush=True,
     )
     try:
-        while not stop["flag"]:
+        while not stop.flag:
             now = pacer.tick()
             k = pacer.k
             t = now - pacer.t0 + 1.0  # offboard clock (> 0 so t_next_* start due)
@@ -507,12 +498,8 @@ def run(
             if duration and t - 1.0 >= duration:
                 break
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        try:
-            token.undeclare()
-        except Exception:
-            pass
+        stop.restore()
+        undeclare_quietly(token)
         faults.close()
         session.close()
         print(

@@ -20,6 +20,8 @@ import sys
 import time
 from dataclasses import dataclass
 
+from arena.lifecycle import SignalStop
+
 GRACE = 5.0  # s between SIGTERM and SIGKILL on shutdown
 
 
@@ -189,12 +191,7 @@ def up(
     kids = plan(
         vehicles, port, arena, mission, speed, per_process, dashboard, dashboard_port, model, seed
     )
-    stop = {"sig": 0}
-
-    def _on_signal(signum, frame):
-        stop["sig"] = signum
-
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop = SignalStop()
     status = 0
     started: list[Child] = []
     try:
@@ -204,7 +201,7 @@ def up(
             print(f"arena up: router did not open port {port}", file=log, flush=True)
             return 1
         for c in kids[1:]:
-            if stop["sig"]:
+            if stop.flag:
                 break
             started.append(spawn(c))
         print(
@@ -214,7 +211,7 @@ def up(
             flush=True,
         )
         t_end = time.monotonic() + duration if duration > 0 else None
-        while not stop["sig"]:
+        while not stop.flag:
             time.sleep(0.2)
             for c in started:
                 rc = c.proc.poll()
@@ -238,7 +235,6 @@ def up(
                     pass
         for c in reversed(started):
             stop_group(c.proc)
-        for s, h in old.items():
-            signal.signal(s, h)
+        stop.restore()
         print("arena up: stopped", file=log, flush=True)
-    return status if not stop["sig"] else 0
+    return status if not stop.flag else 0

@@ -29,15 +29,14 @@ Timing (ARCHITECTURE.md, "Time"):
 from __future__ import annotations
 
 import collections
-import gc
 import math
-import signal
 import sys
 import time
 import zlib
 
 import numpy as np
 
+from arena.lifecycle import SignalStop, freeze_gc, undeclare_quietly
 from channels import messages as msg
 from channels.pacing import Pacer
 from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure
@@ -191,10 +190,6 @@ def run(
     clocks: dict[tuple, ClockMap] = {}  # a batch's ids -> its publisher's clock
     faults = FaultBoard(session, arena, serve=True)
     token = live.declare_alive(session, arena, "mocap", role="mocap")
-    stop = {"flag": False}
-
-    def _on_signal(signum, frame):
-        stop["flag"] = True
 
     def apply_faults() -> bool:
         """Fault table -> mocap state of every known vehicle; True while crashed."""
@@ -204,11 +199,8 @@ def run(
             fleet.ms["visible"][i] = not tab.any("occlude", vid)
         return tab.any("mocap-crash")
 
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    # numba and zenoh leave ~10^5 long-lived objects: a full collection of them takes 20-50 ms,
-    # longer than the vehicles' command timeout. Freeze them so the GC never walks them again.
-    gc.collect()
-    gc.freeze()
+    stop = SignalStop()
+    freeze_gc()
     pacer = Pacer(1.0 / rate_hz)
     t_start = pacer.t0
     rejected = frames = 0
@@ -220,7 +212,7 @@ def run(
         flush=True,
     )
     try:
-        while not stop["flag"]:
+        while not stop.flag:
             now = pacer.tick()
             k = pacer.k
             # truth in (latest per vehicle): one batch per vehicle process
@@ -298,16 +290,8 @@ def run(
             if duration and now - t_start >= duration:
                 break
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        try:
-            sub.undeclare()
-        except Exception:
-            pass
-        try:
-            token.undeclare()
-        except Exception:
-            pass
+        stop.restore()
+        undeclare_quietly(sub, token)
         faults.close()
         session.close()
         print(

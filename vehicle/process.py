@@ -35,12 +35,10 @@ firmware (a new power-on calibration), level on the floor, a new token, telemetr
 
 from __future__ import annotations
 
-import gc
 import hashlib
 import math
 import os
 import re
-import signal
 import socket
 import sys
 import time
@@ -56,6 +54,7 @@ from arena.errormodel import (
     set_plant,
     vehicle_seed,
 )
+from arena.lifecycle import SignalStop, freeze_gc, undeclare_quietly
 from channels import messages as msg
 from vehicle import firmware, plant
 from vehicle.jit import jit
@@ -557,12 +556,7 @@ def run(
     batch_pub = live.stream_publisher(session, live.truth_batch_key(arena, ids[0]))
     faults = FaultBoard(session, arena, serve=False)
 
-    stop = {"flag": False}
-
-    def _on_signal(signum, frame):
-        stop["flag"] = True
-
-    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    stop = SignalStop()
 
     cmds = np.zeros((INBOX, CMD_COLS))
     upds = np.zeros((INBOX, UPD_COLS))
@@ -574,10 +568,7 @@ def run(
     legacy: list[int] = []  # hosted vehicles whose per-vehicle truth key has a subscriber
     batch_seq = 0
     TruthBatch, encode = msg.TruthBatch, msg.encode
-    # numba and zenoh leave ~10^5 long-lived objects: a full collection of them takes 20-50 ms,
-    # as long as the command timeout. Freeze them so the cyclic GC never walks them again.
-    gc.collect()
-    gc.freeze()
+    freeze_gc()  # arena.lifecycle: a full collection would outlast the command timeout
     sched = realtime()
     steps = late = resyncs = 0
     alive_all = True
@@ -595,7 +586,7 @@ def run(
     models = sorted({" ".join(as_items(v)) or "ideal" for v, _, _ in errors})
     print(f"arena vehicle: plant model: {' | '.join(models)}", file=log, flush=True)
     try:
-        while not stop["flag"]:
+        while not stop.flag:
             deadline = t0 + steps * DT
             now = mono()
             if now < deadline:
@@ -715,14 +706,8 @@ def run(
             if duration and t >= duration:
                 break
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        for i, tok in enumerate(tokens):
-            if alive[i]:
-                try:
-                    tok.undeclare()
-                except Exception:
-                    pass
+        stop.restore()
+        undeclare_quietly(*(tok for i, tok in enumerate(tokens) if alive[i]))
         faults.close()
         session.close()
         n = max(steps, 1)
