@@ -21,11 +21,12 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-from arena.campaign.spec import IDEAL_VEHICLE, Vehicle
+from arena.campaign.spec import IDEAL_VEHICLE, Firmware, Vehicle
 
 GAMMA_CLIP = (0.5, 1.5)  # a drawn thrust factor is kept physical
 
 __all__ = [
+    "firmware_fields",
     "GAMMA_CLIP",
     "IDEAL_VEHICLE",
     "Vehicle",
@@ -74,6 +75,25 @@ def set_mocap(mp, v: Vehicle) -> None:
     """Fill one MOCAP_PARAMS record (mocap.model): the measurement noise."""
     mp["pos_noise"] = v.mocap_pos_noise
     mp["att_noise"] = math.radians(v.mocap_att_noise_deg)
+
+
+def firmware_fields(fw: Firmware) -> dict[str, float]:
+    """A campaign's [firmware] as FIRMWARE_PARAMS fields (vehicle.firmware), for both backends:
+    the simulator's records and the live vehicle process's overrides."""
+    return {
+        "zeta": fw.zeta,
+        "omega_n": fw.omega_n,
+        "k_q": fw.k_q,
+        "update_delay_steps": fw.update_delay_steps,
+        "lambda_": fw.lambda_,
+        "cmd_timeout": fw.cmd_timeout,
+        "hover_time": fw.hover_time,
+        "crash_accel": fw.crash_accel,
+        "angle_limit": math.radians(fw.angle_limit_deg),
+        "gate_max_update_age": fw.gate_max_update_age,
+        "gate_max_angle": math.radians(fw.gate_max_angle_deg),
+        "gate_max_speed": fw.gate_max_speed,
+    }
 
 
 def set_feedforward(op, v: Vehicle) -> None:

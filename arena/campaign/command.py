@@ -125,7 +125,7 @@ def _connect(args) -> list[str] | None:
 
 
 def run_command(args) -> int:
-    from arena.campaign import compare, fig5, metrics, runner, spec
+    from arena.campaign import metrics, runner, spec
 
     t_start = time.perf_counter()
     connect = _connect(args)
@@ -154,14 +154,7 @@ def run_command(args) -> int:
     t_metrics = time.perf_counter()
     rows = metrics.trial_rows(result)
     summary = metrics.summarize(result, rows, source=str(args.file))
-    table = compare.markdown(summary)
-    metrics.write_trials_csv(out / "trials.csv", rows)
-    metrics.write_summary_json(out / "summary.json", summary)
-    with atomic_write(out / "comparison.md") as f:
-        f.write(table)
-    t_fig = time.perf_counter()
-    fig5.write(out / "fig5.png", result, rows)
-    t_end = time.perf_counter()
+    table, t_fig, t_end = _write_outputs(out, result, rows, summary)
 
     if not args.quiet:
         print(table, end="")
@@ -174,8 +167,23 @@ def run_command(args) -> int:
     return 0
 
 
+def _write_outputs(out, result, rows: list[dict], summary: dict) -> tuple[str, float, float]:
+    """trials.csv, summary.json, comparison.md and fig5.png, each written atomically, the same
+    for either backend; returns the comparison table and when the figure started and ended."""
+    from arena.campaign import compare, fig5, metrics
+
+    table = compare.markdown(summary)
+    metrics.write_trials_csv(out / "trials.csv", rows)
+    metrics.write_summary_json(out / "summary.json", summary)
+    with atomic_write(out / "comparison.md") as f:
+        f.write(table)
+    t_fig = time.perf_counter()
+    fig5.write(out / "fig5.png", result, rows)
+    return table, t_fig, time.perf_counter()
+
+
 def _run_live(args, c, connect, t_start: float) -> int:
-    from arena.campaign import compare, fig5, live, metrics
+    from arena.campaign import live, metrics
 
     if args.seed is not None:
         if not 0 <= args.seed <= 2**63 - 1:
@@ -205,14 +213,7 @@ def _run_live(args, c, connect, t_start: float) -> int:
     summary = metrics.summarize(result, rows, source=str(args.file))
     summary["backend"] = "zenoh"
     summary["live"] = result.info
-    table = compare.markdown(summary)
-    metrics.write_trials_csv(out / "trials.csv", rows)
-    metrics.write_summary_json(out / "summary.json", summary)
-    with atomic_write(out / "comparison.md") as f:
-        f.write(table)
-    t_fig = time.perf_counter()
-    fig5.write(out / "fig5.png", result, rows)
-    t_end = time.perf_counter()
+    table, t_fig, t_end = _write_outputs(out, result, rows, summary)
     if not args.quiet:
         print(table, end="")
         print(

@@ -262,20 +262,10 @@ def vehicle_main() -> None:
 
 def firmware_params(c: Campaign) -> dict[str, float]:
     """The campaign's [firmware] as FIRMWARE_PARAMS overrides (as arena.campaign.runner.build)."""
-    fw = c.firmware
+    from arena.errormodel import firmware_fields
+
     return {
-        "zeta": fw.zeta,
-        "omega_n": fw.omega_n,
-        "k_q": fw.k_q,
-        "update_delay_steps": fw.update_delay_steps,
-        "lambda_": fw.lambda_,
-        "cmd_timeout": fw.cmd_timeout,
-        "hover_time": fw.hover_time,
-        "crash_accel": fw.crash_accel,
-        "angle_limit": math.radians(fw.angle_limit_deg),
-        "gate_max_update_age": fw.gate_max_update_age,
-        "gate_max_angle": math.radians(fw.gate_max_angle_deg),
-        "gate_max_speed": fw.gate_max_speed,
+        **firmware_fields(c.firmware),
         # the simulator's trials never hold a still hover long enough to recalibrate the gyros
         # (Sec. V-B); the live line-up does, and a calibration over the settling (or the run-up)
         # leaves a bias estimate that tilts the emergency hover

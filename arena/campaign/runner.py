@@ -26,6 +26,7 @@ from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Case
 from arena.errormodel import (
     GAMMA_CLIP,  # noqa: F401 (re-exported; it lives with the draws)
     draw_errors,
+    firmware_fields,
     set_feedforward,
     set_mocap,
     set_plant,
@@ -131,7 +132,7 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
     trials = trials_of(c, ideal_too)
     b = sim.new_batch(len(trials), seeds=np.array([t.seed for t in trials], dtype=np.int64))
     vehicles = {"model": c.vehicle, "ideal": IDEAL_VEHICLE}
-    fw, lk = c.firmware, c.link
+    fw_fields, lk = firmware_fields(c.firmware), c.link
     for t in trials:
         i = t.index
         v = vehicles[t.variant]
@@ -143,18 +144,8 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
         op["update_period"] = 1.0 / lk.update_rate_hz
         b.os[i]["t_next_update"] = update_phase(t.seed, 1.0 / lk.update_rate_hz)
         fp = b.fp[i]
-        fp["zeta"] = fw.zeta
-        fp["omega_n"] = fw.omega_n
-        fp["k_q"] = fw.k_q
-        fp["update_delay_steps"] = fw.update_delay_steps
-        fp["lambda_"] = fw.lambda_
-        fp["cmd_timeout"] = fw.cmd_timeout
-        fp["hover_time"] = fw.hover_time
-        fp["crash_accel"] = fw.crash_accel
-        fp["angle_limit"] = math.radians(fw.angle_limit_deg)
-        fp["gate_max_update_age"] = fw.gate_max_update_age
-        fp["gate_max_angle"] = math.radians(fw.gate_max_angle_deg)
-        fp["gate_max_speed"] = fw.gate_max_speed
+        for key, value in fw_fields.items():
+            fp[key] = value
         for link, name in ((b.link_cmd, "cmd"), (b.link_data, "data"), (b.link_mocap, "mocap")):
             link[i]["delay"] = getattr(lk, f"{name}_delay")
             link[i]["jitter"] = getattr(lk, f"{name}_jitter")
