@@ -30,12 +30,10 @@ CAMERA_FOV_DEG = 75.0  # viser's default vertical field of view
 DRAW_SCALE = 2.5  # draw vehicles larger than life (x2.5) so they read in a 10 m room
 
 
-def _box(cx, cy, cz, sx, sy, sz):
-    """Vertices (8, 3) and faces (12, 3) of an axis-aligned box."""
-    x0, x1 = cx - sx / 2, cx + sx / 2
-    y0, y1 = cy - sy / 2, cy + sy / 2
-    z0, z1 = cz - sz / 2, cz + sz / 2
-    v = np.array(
+def _corners(x0, y0, z0, x1, y1, z1) -> np.ndarray:
+    """The 8 corners (8, 3) of an axis-aligned box: the bottom face, then the top, both
+    counter-clockwise from (x0, y0)."""
+    return np.array(
         [
             [x0, y0, z0],
             [x1, y0, z0],
@@ -47,6 +45,14 @@ def _box(cx, cy, cz, sx, sy, sz):
             [x0, y1, z1],
         ]
     )
+
+
+def _box(cx, cy, cz, sx, sy, sz):
+    """Vertices (8, 3) and faces (12, 3) of an axis-aligned box."""
+    x0, x1 = cx - sx / 2, cx + sx / 2
+    y0, y1 = cy - sy / 2, cy + sy / 2
+    z0, z1 = cz - sz / 2, cz + sz / 2
+    v = _corners(x0, y0, z0, x1, y1, z1)
     f = np.array(
         [
             [0, 2, 1],
@@ -105,18 +111,7 @@ def arena_edges(lo=ARENA_MIN, hi=ARENA_MAX) -> np.ndarray:
     """The 12 edges of the arena volume, (12, 2, 3)."""
     x0, y0, z0 = lo
     x1, y1, z1 = hi
-    c = np.array(
-        [
-            [x0, y0, z0],
-            [x1, y0, z0],
-            [x1, y1, z0],
-            [x0, y1, z0],
-            [x0, y0, z1],
-            [x1, y0, z1],
-            [x1, y1, z1],
-            [x0, y1, z1],
-        ]
-    )
+    c = _corners(x0, y0, z0, x1, y1, z1)
     e = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4)]
     e += [(0, 4), (1, 5), (2, 6), (3, 7)]
     return np.array([[c[a], c[b]] for a, b in e], dtype=np.float32)
