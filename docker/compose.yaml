@@ -3,18 +3,23 @@
 # Each vehicle replica takes its id from its container (`--id auto`: replica n -> v<n>), so any
 # --scale gives distinct ids with no hand editing. Inside the compose network the router listens on
 # every interface of its container; only the dashboard's port is published, on loopback.
+# Overrides (add with a further -f):
+#   compose.zenohd.yaml  the stock eclipse/zenoh router (zenohd) instead of `arena router`
+#   compose.ground.yaml  publish the router's 7447 so a second host (compose.vehicles.yaml) can link
+# The image is built by the mocap service (always ours), not the router, so an override can swap
+# the router's image without inheriting a build section.
 name: zenoh-arena
 
 services:
   router:
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
     image: zenoh-arena:latest
     command: ["arena", "router", "--listen", "tcp/0.0.0.0:7447"]
     restart: unless-stopped
 
   mocap:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
     image: zenoh-arena:latest
     command: ["arena", "mocap", "--connect", "tcp/router:7447"]
     depends_on: ["router"]

@@ -1,8 +1,14 @@
-"""docker/Dockerfile and docker/compose.yaml, checked without a Docker engine.
+"""docker/Dockerfile and the compose files, checked without a Docker engine.
 
-compose.yaml is parsed with PyYAML when it is installed, else with the tiny block-YAML reader
-below (mappings, ``- `` lists, flow lists of quoted strings, scalars: the subset compose.yaml is
-written in). Every service's command must parse as a real `arena` subcommand.
+The compose files are parsed with PyYAML when it is installed, else with the tiny block-YAML reader
+below (mappings, ``- `` lists, flow lists of quoted strings, scalars: the subset they are written
+in). Every service command that runs `arena` must parse as a real `arena` subcommand, after the
+``${VAR...}`` interpolation compose applies (:func:`interpolate`).
+
+- compose.yaml: the ground station and a scalable vehicle service;
+- compose.zenohd.yaml: override, the stock eclipse/zenoh router in place of ours;
+- compose.ground.yaml: override, the router's 7447 published for a second host;
+- compose.vehicles.yaml: a second host, its own router linked to ${GROUND_HOST} and vehicles.
 """
 
 from __future__ import annotations
@@ -17,7 +23,17 @@ from arena.cli import build_parser
 
 ROOT = Path(__file__).resolve().parent.parent
 COMPOSE = ROOT / "docker" / "compose.yaml"
+ZENOHD = ROOT / "docker" / "compose.zenohd.yaml"
+GROUND = ROOT / "docker" / "compose.ground.yaml"
+VEHICLES = ROOT / "docker" / "compose.vehicles.yaml"
 DOCKERFILE = ROOT / "docker" / "Dockerfile"
+
+# Every flag of zenohd 1.x (zenohd/src/main.rs, struct Args), long and short.
+ZENOHD_FLAGS = {
+    "-c", "--config", "-l", "--listen", "-e", "--connect", "-i", "--id", "-P", "--plugin",
+    "--plugin-search-dir", "--no-timestamp", "--no-multicast-scouting", "--rest-http-port",
+    "--cfg", "--adminspace-permissions",
+}  # fmt: skip
 
 
 def _scalar(text: str):
@@ -70,8 +86,8 @@ def tiny_yaml(src: str):
     return doc
 
 
-def load_compose() -> dict:
-    text = COMPOSE.read_text()
+def load_compose(path: Path = COMPOSE) -> dict:
+    text = path.read_text()
     try:
         import yaml
     except ImportError:
@@ -79,31 +95,79 @@ def load_compose() -> dict:
     return yaml.safe_load(text)
 
 
+_VAR = re.compile(r"\$\{(\w+)(?:(:?[-?])([^}]*))?\}")
+
+
+def interpolate(text: str, env: dict[str, str]) -> str:
+    """Compose's ``${VAR}``, ``${VAR:-default}``, ``${VAR-default}``, ``${VAR:?error}`` and
+    ``${VAR?error}`` (the colon forms treat an empty value as unset); a missing required variable
+    raises ``KeyError`` with its error text, as compose refuses to start."""
+
+    def sub(m: re.Match) -> str:
+        name, op, arg = m.group(1), m.group(2) or "", m.group(3) or ""
+        value = env.get(name)
+        unset = value is None or (op.startswith(":") and value == "")
+        if op.endswith("?") and unset:
+            raise KeyError(f"{name}: {arg}")
+        if op.endswith("-") and unset:
+            return arg
+        return value or ""
+
+    return _VAR.sub(sub, text)
+
+
+def arena_args(name: str, cmd: list[str], env: dict[str, str] | None = None):
+    """The parsed `arena` command of service ``name`` (interpolated with ``env``), or None when the
+    dashboard module, not installed in this checkout, is what it runs."""
+    assert isinstance(cmd, list) and cmd[0] == "arena", (name, cmd)
+    argv = [interpolate(a, env or {}) for a in cmd[1:]]
+    parser = build_parser()
+    if argv[0] not in parser._subparsers._group_actions[0].choices:  # noqa: SLF001
+        assert argv[0] == "dashboard", f"{name}: {argv[0]!r} is not an arena subcommand"
+        return None
+    args = parser.parse_args(argv)
+    assert callable(args.func)
+    return args
+
+
+def builders(services: dict) -> list[str]:
+    return [n for n, svc in services.items() if "build" in svc]
+
+
 def test_tiny_yaml_reader():
     doc = tiny_yaml('a:\n  b: ["x", "y"]\n  c:\n    - 1\n    - "two"\n  d: plain # note\n')
     assert doc == {"a": {"b": ["x", "y"], "c": [1, "two"], "d": "plain"}}
+
+
+def test_interpolate_like_compose():
+    env = {"A": "10.0.0.5", "E": ""}
+    assert interpolate("tcp/${A:?no A}:7447", env) == "tcp/10.0.0.5:7447"
+    assert interpolate("${B:-16}/${E:-x}/${E-x}/${A:-x}", env) == "16/x//10.0.0.5"
+    assert interpolate("${B}", env) == ""
+    for bad in ("${B:?set B}", "${E:?set E}", "${B?set B}"):
+        with pytest.raises(KeyError, match="set"):
+            interpolate(bad, env)
+    assert interpolate("${E?x}", env) == ""
 
 
 def test_compose_services_and_commands_are_real_arena_subcommands():
     doc = load_compose()
     services = doc["services"]
     assert {"router", "mocap", "offboard", "dashboard", "vehicle"} <= set(services)
-    parser = build_parser()
-    known = set(parser._subparsers._group_actions[0].choices)  # noqa: SLF001
     for name, svc in services.items():
-        cmd = svc["command"]
-        assert isinstance(cmd, list) and cmd[0] == "arena", (name, cmd)
-        if cmd[1] not in known:
-            assert cmd[1] == "dashboard", f"{name}: {cmd[1]!r} is not an arena subcommand"
-            continue  # the dashboard module is not installed in this checkout
-        args = parser.parse_args(cmd[1:])
-        assert callable(args.func)
-        if name != "router":
+        args = arena_args(name, svc["command"])
+        if args is not None and name != "router":
             assert args.connect == "tcp/router:7447", name
-    # one image for every role, built once
+    # one image for every role, built once, by a service that is ours in every variant (an
+    # override swapping the router's image must not inherit a build section)
     images = {svc.get("image") for svc in services.values()}
     assert images == {"zenoh-arena:latest"}
-    assert services["router"]["build"]["dockerfile"] == "docker/Dockerfile"
+    assert builders(services) == ["mocap"]
+    assert services["mocap"]["build"]["dockerfile"] == "docker/Dockerfile"
+    # only the dashboard is published, on loopback; a second host needs compose.ground.yaml
+    published = {n: svc["ports"] for n, svc in services.items() if "ports" in svc}
+    assert published == {"dashboard": ["127.0.0.1:8080:8080"]}
+    assert "environment" not in services["vehicle"]  # ground replicas: v01, v02, ...
 
 
 def test_vehicle_replicas_get_distinct_ids_without_editing():
@@ -119,6 +183,111 @@ def test_vehicle_replicas_get_distinct_ids_without_editing():
     assert ids == [f"v{n:02d}" for n in range(1, 13)]
     cids = ["3f2a9b1c0d4e", "a81c0f9e22b7"]
     assert len({auto_id(h, resolve=False) for h in cids}) == 2
+
+
+def test_auto_id_offset(monkeypatch):
+    from vehicle import process
+
+    replica = "zenoh-arena-air-vehicle-3"
+    monkeypatch.delenv(process.ID_OFFSET_ENV, raising=False)
+    assert process.auto_id(replica, resolve=False) == "v03"
+    assert process.auto_id(replica, resolve=False, offset=16) == "v19"
+    monkeypatch.setenv(process.ID_OFFSET_ENV, "16")
+    assert process.auto_id(replica, resolve=False) == "v19"
+    assert process.auto_id(replica, resolve=False, offset=0) == "v03"  # the argument wins
+    # the PTR path (compose's DNS names the replica) takes the offset too
+    monkeypatch.setattr(
+        process, "_replica_name", lambda host: f"{replica}.zenoh-arena-air_default."
+    )
+    assert process.auto_id("3f2a9b1c0d4e") == "v19"
+    # a name without a replica number is unique already: no offset
+    monkeypatch.setattr(process, "_replica_name", lambda host: "")
+    assert process.auto_id("3f2a9b1c0d4e") == "3f2a9b1c0d4e"
+    for bad in ("-1", "x", "1.5", "10000"):
+        monkeypatch.setenv(process.ID_OFFSET_ENV, bad)
+        with pytest.raises(ValueError, match=process.ID_OFFSET_ENV):
+            process.auto_id(replica, resolve=False)
+    monkeypatch.setenv(process.ID_OFFSET_ENV, "")
+    assert process.auto_id(replica, resolve=False) == "v03"
+
+
+def test_zenohd_override_runs_the_stock_router_of_our_zenoh_version():
+    from importlib.metadata import version
+
+    base = load_compose()["services"]
+    over = load_compose(ZENOHD)["services"]
+    assert set(over) == {"router"}  # nothing else changes
+    router = {**base["router"], **over["router"]}  # compose's merge for these keys
+    assert router["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
+    assert "build" not in router  # else compose would build our Dockerfile under zenohd's tag
+    cmd = router["command"]  # arguments to the image's entrypoint, /zenohd
+    assert cmd[0] != "arena" and "zenohd" not in cmd[0]
+    flags = [a for a in cmd if a.startswith("-")]
+    assert set(flags) <= ZENOHD_FLAGS, set(flags) - ZENOHD_FLAGS
+    assert "--no-multicast-scouting" in flags
+    listen = [cmd[i + 1] for i, a in enumerate(cmd) if a in ("-l", "--listen")]
+    assert listen and set(listen) <= {"tcp/0.0.0.0:7447", "tcp/[::]:7447"}, listen
+    assert not any(a in ("-e", "--connect") for a in cmd)
+    # the clients' endpoint is the service name and the port zenohd listens on
+    for name, svc in base.items():
+        args = arena_args(name, svc["command"])
+        if args is not None and name != "router":
+            assert args.connect == "tcp/router:7447", name
+
+
+def test_ground_override_publishes_the_router_port():
+    base = load_compose()["services"]
+    over = load_compose(GROUND)["services"]
+    assert set(over) == {"router"} and set(over["router"]) == {"ports"}
+    assert over["router"]["ports"] == ["7447:7447"]
+    assert "ports" not in base["router"]
+    # the vehicles host links to the port published here
+    vr = arena_args(
+        "router", load_compose(VEHICLES)["services"]["router"]["command"], {"GROUND_HOST": "g"}
+    )
+    assert vr.connect == ["tcp/g:7447"]
+
+
+def test_vehicles_host_links_its_router_to_the_ground_host():
+    doc = load_compose(VEHICLES)
+    assert doc["name"] != load_compose()["name"]  # its own project, even on the ground's machine
+    services = doc["services"]
+    assert set(services) == {"router", "vehicle"}
+    assert {svc.get("image") for svc in services.values()} == {"zenoh-arena:latest"}
+    assert builders(services) == ["vehicle"]
+    assert services["vehicle"]["build"]["dockerfile"] == "docker/Dockerfile"
+    assert not any("ports" in svc for svc in services.values())
+    cmd = services["router"]["command"]
+    with pytest.raises(KeyError, match="GROUND_HOST"):
+        arena_args("router", cmd, {})  # compose refuses to start without GROUND_HOST
+    args = arena_args("router", cmd, {"GROUND_HOST": "10.0.0.5"})
+    assert args.func.__name__ == "cmd_router"
+    assert args.listen == ["tcp/0.0.0.0:7447"]
+    assert args.connect == ["tcp/10.0.0.5:7447"]
+    veh = services["vehicle"]
+    args = arena_args("vehicle", veh["command"], {})
+    assert args.func.__name__ == "cmd_vehicle"
+    assert args.id == "auto" and args.count == 1
+    assert args.connect == "tcp/router:7447"
+    assert "hostname" not in veh and "container_name" not in veh  # would break --scale
+    assert veh["depends_on"] == ["router"]
+
+
+def test_two_hosts_of_twelve_get_distinct_ids_and_pads(monkeypatch):
+    """Both hosts' replicas are numbered 1..12; the vehicles host's offset keeps ids and spawn pads
+    apart."""
+    from vehicle import process
+
+    env = load_compose(VEHICLES)["services"]["vehicle"]["environment"]
+    offset = interpolate(env[process.ID_OFFSET_ENV], {})
+    assert interpolate(env[process.ID_OFFSET_ENV], {process.ID_OFFSET_ENV: "32"}) == "32"
+    monkeypatch.delenv(process.ID_OFFSET_ENV, raising=False)
+    ground = [process.auto_id(f"zenoh-arena-vehicle-{n}", resolve=False) for n in range(1, 13)]
+    monkeypatch.setenv(process.ID_OFFSET_ENV, offset)
+    air = [process.auto_id(f"zenoh-arena-air-vehicle-{n}", resolve=False) for n in range(1, 13)]
+    assert ground == [f"v{n:02d}" for n in range(1, 13)]
+    assert len(set(ground + air)) == 24, air
+    assert len({process.spawn_position(v) for v in ground + air}) == 24
 
 
 def test_dockerfile_one_image_for_every_role():

@@ -98,7 +98,10 @@ def hosted_ids(first: str, count: int = 1) -> list[str]:
     return [f"{prefix}{int(num) + i:0{width}d}" for i in range(count)]
 
 
-def auto_id(hostname: str | None = None, resolve: bool = True) -> str:
+ID_OFFSET_ENV = "ARENA_ID_OFFSET"
+
+
+def auto_id(hostname: str | None = None, resolve: bool = True, offset: int | None = None) -> str:
     """An id for ``--id auto``, distinct per container without hand editing.
 
     Docker Compose names replicas ``<project>-<service>-<n>``, and its embedded DNS server answers
@@ -107,16 +110,26 @@ def auto_id(hostname: str | None = None, resolve: bool = True) -> str:
     the resolver of /etc/resolv.conf directly (``gethostbyaddr`` would read /etc/hosts, which
     only knows the container id). Failing that, a hostname ending in digits gives ``v<digits>``,
     anything else the sanitised hostname itself (a container id is unique).
+
+    Replica numbers restart at 1 on every host, so ``offset`` (default: the ``ARENA_ID_OFFSET``
+    environment variable, else 0; 0..9999) is added to n: with 16, a second host's replicas are
+    v17, v18, ... (docker/compose.vehicles.yaml sets it). The sanitised-hostname fallback has no
+    number and ignores it.
     """
     host = hostname or socket.gethostname()
+    if offset is None:
+        raw = os.environ.get(ID_OFFSET_ENV, "").strip() or "0"
+        if not re.fullmatch(r"\d{1,4}", raw):
+            raise ValueError(f"{ID_OFFSET_ENV}={raw!r}: expected an integer in 0..9999")
+        offset = int(raw)
     if resolve:
         name = _replica_name(host)
         m = re.fullmatch(r".*-(\d+)", name.split(".")[0]) if name else None
         if m:
-            return f"v{int(m.group(1)):02d}"
+            return f"v{int(m.group(1)) + offset:02d}"
     m = re.fullmatch(r"[A-Za-z_\-]*?-?(\d+)", host)
     if m:
-        return f"v{int(m.group(1)):02d}"
+        return f"v{int(m.group(1)) + offset:02d}"
     clean = re.sub(r"[^A-Za-z0-9_\-]", "-", host)[:64].strip("-")
     return clean or "v01"
 
