@@ -122,7 +122,10 @@ def cmd_router(args) -> int:
 def cmd_vehicle(args) -> int:
     from vehicle import process
 
-    first = process.auto_id() if args.id == "auto" else args.id
+    try:
+        first = process.auto_id() if args.id == "auto" else args.id
+    except ValueError as exc:  # a bad ARENA_ID_OFFSET
+        raise _usage(f"--id auto: {exc}") from None
     if not _ID.match(first):
         raise _usage(f"--id: {first!r} must be 1-64 letters, digits, '_' or '-' (or auto)")
     if not 1 <= args.count <= 1000:

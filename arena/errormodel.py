@@ -42,10 +42,12 @@ __all__ = [
 
 def draw_errors(seed: int, v: Vehicle) -> tuple[np.ndarray, np.ndarray]:
     """(gyro bias (3,), thrust factors (4,)) for one trial or vehicle: N(0, sigma) per axis and
-    per rotor, from a numpy Generator seeded by ``seed`` (the same draw on either backend)."""
+    per rotor around the vehicle's persistent thrust_factor_offset, from a numpy Generator seeded
+    by ``seed`` (the same draw on either backend)."""
     z = np.random.default_rng(seed).standard_normal(7)
     bias = v.gyro_bias_sigma * z[:3]
-    gamma = np.clip(1.0 + v.thrust_factor_sigma * z[3:], *GAMMA_CLIP)
+    offset = np.asarray(v.thrust_factor_offset, dtype=float)
+    gamma = np.clip(1.0 + offset + v.thrust_factor_sigma * z[3:], *GAMMA_CLIP)
     return bias, gamma
 
 

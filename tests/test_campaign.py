@@ -433,3 +433,25 @@ def test_floor_contacts_are_classified_by_phase():
     # the ideal vehicle: exactly 1.5 m in sqrt(2 h / a) s, touching down at 1.73 m/s
     assert rows[2]["impact_speed"] == pytest.approx(math.sqrt(2 * 1.0 * 1.5), rel=0.02)
     assert rows[2]["climb_in_hover"] == pytest.approx(0.0, abs=0.01)
+
+
+def test_a_vehicle_offset_is_the_same_in_every_trial_and_climbs_from_hover():
+    """thrust_factor_offset is the vehicle's own calibration error, shared by all its trials:
+    rotors giving 1 % more than the firmware believes lift it by g delta T^2 / 2 = 0.20 m in the
+    2 s hover, every trial, while the per-trial draws scatter each rotor around that offset."""
+    text = (
+        'name = "one vehicle"\nseed = 3\ntrials = 6\nduration = 3.0\n'
+        "[vehicle]\nthrust_factor_offset = [0.01, 0.01, 0.01, 0.01]\n"
+        "thrust_factor_sigma = 0.001\n"
+        '[[case]]\nname = "hover"\ninitial_speed = 0.0\nfault = { kind = "mocap_outage" }\n'
+    )
+    c = spec.decode(text)
+    rows = metrics.trial_rows(runner.run(c))
+    gammas = np.array([[r[f"gamma_{i}"] for i in range(1, 5)] for r in rows])
+    assert gammas.mean() == pytest.approx(1.01, abs=0.001)
+    assert gammas.std() > 0  # the per-trial draws still differ
+    for r in rows:
+        assert r["climb_in_hover"] == pytest.approx(0.5 * 0.01 * 9.81 * 2.0**2, rel=0.15)
+    bad = text.replace("[0.01, 0.01, 0.01, 0.01]", "[0.01, 0.01, 0.3, 0.01]")
+    with pytest.raises(spec.UsageError, match="thrust_factor_offset"):
+        spec.decode(bad)

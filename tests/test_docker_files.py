@@ -211,6 +211,16 @@ def test_auto_id_offset(monkeypatch):
     assert process.auto_id(replica, resolve=False) == "v03"
 
 
+def test_a_bad_id_offset_is_one_line_from_the_cli(monkeypatch, capsys):
+    from arena import cli
+    from vehicle import process
+
+    monkeypatch.setenv(process.ID_OFFSET_ENV, "x")
+    assert cli.main(["vehicle", "--id", "auto", "--connect", "tcp/127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and process.ID_OFFSET_ENV in err[0], err
+
+
 def test_zenohd_override_runs_the_stock_router_of_our_zenoh_version():
     from importlib.metadata import version
 

@@ -43,6 +43,7 @@ def Range(lo: float, hi: float, *, lo_open: bool = False) -> object:  # used as 
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0, le=1e3)]
 Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 Delay = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
+Offset = Annotated[float, msgspec.Meta(ge=-0.2, le=0.2)]
 Trials = Annotated[int, msgspec.Meta(ge=1, le=100_000)]
 Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[^\x00-\x1f\x7f]+$")]
 
@@ -57,6 +58,9 @@ class Vehicle(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     # residual calibration errors, drawn per trial (numpy Generator seeded by the trial seed)
     gyro_bias_sigma: Range(0.0, 0.5) = 0.0  # rad/s, std per axis of the uncalibrated gyro bias
     thrust_factor_sigma: Range(0.0, 0.2) = 0.0  # std of gamma_i - 1 per rotor (clipped to +-50 %)
+    # the vehicle's own, persistent part of gamma_i - 1 (rotors 1..4): the same in every trial, as
+    # when one vehicle is flown N times (the paper's ten runs); each trial's draw scatters around it
+    thrust_factor_offset: tuple[Offset, Offset, Offset, Offset] = (0.0, 0.0, 0.0, 0.0)
     # aerodynamics and actuators
     rotor_drag: Range(0.0, 10.0) = 0.0  # 1/s, linear in body-frame airspeed, rotor plane
     rotor_drag_z: Range(0.0, 10.0) = 0.0  # 1/s, linear along body z
