@@ -197,8 +197,21 @@ class Ground:
         m["t_start"] = t
         m["yaw"] = 0.0
         self.os["integral"][i] = 0.0
-        self.os["t_next_ctrl"][i] = 0.0
+        self.stagger(tr, t)
         self.set_stage(tr, TAKEOFF, t)
+
+    def stagger(self, tr: Track, t: float) -> None:
+        """Start tr's commands on its own slot of the 60 Hz period: due at k * period + its phase
+        on the offboard clock, phase = frac(index * 0.618...) * period (golden-ratio spacing, even
+        for any number of vehicles). Without it a vehicle's phase is the stage-machine tick of its
+        take-off, which the vehicles of one process (calibrated together) share: their commands
+        then leave in one 2 ms pacer tick for good, and the last of such a burst waits behind the
+        others on the way (bench/cmd_latency_breakdown.py: 12 vehicles in one process, bursts of
+        up to 6, p99 publish -> accepted 1.7-2.1 ms; spread out, 1-2 per tick, 0.6-0.9 ms)."""
+        i = tr.index
+        period = float(self.op["period"][i])
+        phase = ((i * _GOLDEN) % 1.0) * period
+        self.os["t_next_ctrl"][i] = t + (phase - t) % period
 
     def _mission(self, tr: Track, t: float) -> None:
         i, sp = tr.index, self.spec
@@ -256,6 +269,7 @@ class Ground:
                     # we lost track of it (our restart, a router restart) while it flies:
                     # resume the mission where it is, the estimator has re-converged
                     self.os["integral"][i] = 0.0
+                    self.stagger(tr, t)
                     self._mission(tr, t)
             elif st in (TAKEOFF, MISSION):
                 if not tel_fresh and t - tr.t_stage > 1.0:
@@ -300,6 +314,7 @@ class Ground:
 
 
 _COMMANDING = frozenset({TAKEOFF, MISSION, LANDING, LANDED})
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 def warm_up(g: Ground | None = None, frames=None, upd=None, due=None) -> None:

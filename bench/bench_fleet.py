@@ -68,6 +68,20 @@ def _proc_jiffies(pids) -> float:
     return tot
 
 
+def cpu_window(pids, seconds: float) -> dict:
+    """Sleep ``seconds``; the machine's busy share of all its cores over them (cpu_busy, %), the
+    share of the processes ``pids`` on the same scale (cpu_arena) and the 1-minute load average."""
+    b0, a0, p0 = *_cpu_times(), _proc_jiffies(pids)
+    time.sleep(seconds)
+    b1, a1, p1 = *_cpu_times(), _proc_jiffies(pids)
+    return {
+        "load1": os.getloadavg()[0],
+        "cpu_busy": 100.0 * (b1 - b0) / max(a1 - a0, 1.0),
+        "cpu_arena": 100.0 * (p1 - p0) / max(a1 - a0, 1.0),
+        "ncpu": os.cpu_count() or 1,
+    }
+
+
 def run_one(n: int, per_process: int, seconds: float, mission: str, verbose: bool = True) -> dict:
     arena = LiveArena(Path(tempfile.mkdtemp(prefix="bench-fleet-")))
     row = {"n": n, "k": per_process, "procs": -(-n // per_process)}
@@ -83,15 +97,7 @@ def run_one(n: int, per_process: int, seconds: float, mission: str, verbose: boo
                 print("not every vehicle got airborne within 90 s")
         start = {v: arena.tel.get(v) for v in ids}
         arena.tel_history.clear()
-        pids = [p.pid for p in arena.procs.values()]
-        b0, a0, p0 = *_cpu_times(), _proc_jiffies(pids)
-        time.sleep(seconds)
-        b1, a1, p1 = *_cpu_times(), _proc_jiffies(pids)
-        row["load1"] = os.getloadavg()[0]
-        ncpu = os.cpu_count() or 1
-        row["cpu_busy"] = 100.0 * (b1 - b0) / max(a1 - a0, 1.0)  # % of all cores
-        row["cpu_arena"] = 100.0 * (p1 - p0) / max(a1 - a0, 1.0) * 1.0  # same scale
-        row["ncpu"] = ncpu
+        row.update(cpu_window([p.pid for p in arena.procs.values()], seconds))
         arena.pump()
         samples = [t for h in arena.tel_history.values() for t in h]
         lat = np.array([t.cmd_latency_ms for t in samples if math.isfinite(t.cmd_latency_ms)])

@@ -76,3 +76,28 @@ def test_garbage_on_the_command_key_is_counted_in_the_callback(vehicle) -> None:
         pub.put(payload)
     a.wait(lambda: a.tel["v01"].rejected_decode == 3, 10.0, "three rejected payloads")
     assert a.alive("v01"), a.log("v01")
+
+
+def test_commands_of_vehicles_taking_off_together_are_spread_over_the_ticks() -> None:
+    """50 vehicles that take off in the same stage-machine tick: each still gets a command every
+    1/60 s, the first within one period, but on its own phase, so the ground station's 2 ms
+    ticks carry a few commands each rather than all 50 in one burst."""
+    from arena.ground import Ground, MissionSpec
+
+    g = Ground(MissionSpec(), capacity=64)
+    t0 = 10.0
+    tracks = [g.add(f"v{i + 1:02d}", t0) for i in range(50)]
+    for tr in tracks:
+        g._takeoff(tr, t0)
+    per_tick, first, count = [], {}, {tr.vid: 0 for tr in tracks}
+    for k in range(500):  # 1 s of 2 ms ticks
+        t = t0 + 0.002 * k
+        out = g.step_commands(t)
+        per_tick.append(len(out))
+        for tr, _ in out:
+            first.setdefault(tr.vid, t)
+            count[tr.vid] += 1
+    period = float(g.op["period"][0])
+    assert all(59 <= c <= 61 for c in count.values()), count
+    assert max(first.values()) - t0 <= period + 0.002
+    assert max(per_tick) <= 10, max(per_tick)  # 50 / 8.3 ticks per period = 6 on average
