@@ -647,7 +647,7 @@ class Fleet:
                             z0 = max(0.0, float(p[2]))
                             mission(i, missions.LINE, (p[0], p[1], z0), (0, 0, TAKEOFF_SPEED), tg)
                             g.os["integral"][i] = 0.0
-                            g.os["t_next_ctrl"][i] = 0.0
+                            g.stagger(trk, tg)  # its own command phase: no bursts
                             g.set_stage(trk, ground.TAKEOFF, tg)
                             s.stage, s.t_stage, s.t_leg = TAKEOFF, tg, (h - z0) / TAKEOFF_SPEED
                 elif s.stage == TAKEOFF and el >= s.t_leg:
