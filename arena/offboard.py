@@ -155,7 +155,10 @@ def command_due(os, op, ms, t: float, cmd) -> bool:
     """At ~60 Hz: fill cmd = (c, p, q, r, mocap_ok) and return True."""
     if t < os.t_next_ctrl:
         return False
-    os.t_next_ctrl = max(os.t_next_ctrl + op.period, t - op.period)
+    nxt = os.t_next_ctrl + op.period
+    if nxt <= t:  # a stall: this command stands for the missed ones; the next is on its own phase
+        nxt += (math.floor((t - nxt) / op.period + 1e-6) + 1.0) * op.period  # 1e-6: a slot at t
+    os.t_next_ctrl = nxt
     ok = est.mocap_ok(os, op, t)
     if ok:
         control(os, op, ms, t, cmd)

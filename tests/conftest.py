@@ -1,56 +1,21 @@
 """Shared set-up for the model tests.
 
-Numba cache: every kernel is compiled with ``cache=True``, and numba invalidates a cached kernel
-only when *its own* source file changes, not when a function it calls (in another file) or a
-module constant it froze does. A test run against a stale arena/sim.py kernel would keep testing
-the old estimator after a fix in vehicle/estimator.py. So the tests compile into a cache
-directory keyed by a digest of the model sources (see _source_digest): unchanged sources reuse
-it, an edit to any of them starts a fresh one (a cold compile costs ~15 s of CPU; each directory
-holds ~3 MB under the system temp dir). This must run before numba is imported, which is why it
-sits at the top of conftest.py.
+Numba cache: vehicle.jit keeps the compiled kernels in a directory keyed by a digest of the model
+sources, so a test never runs a stale kernel after an edit to a function it calls (see its
+docstring).
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import pathlib
-import tempfile
 
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
+import numpy as np
+import pytest
 
-
-# modules whose constants the kernels freeze at compile time without defining a kernel themselves
-_CONSTANTS = ("vehicle/hummingbird.py", "vehicle/phases.py", "vehicle/records.py")
-_CONSTANTS += ("channels/messages.py",)
-
-
-def _source_digest() -> str:
-    """Digest of every model source that can end up inside a compiled kernel: the files that
-    define kernels (they mention ``jit``) and the constant modules above. Process, transport and
-    dashboard code does not count, so editing it does not force a recompile."""
-    h = hashlib.sha256()
-    for pkg in ("vehicle", "arena", "mocap", "channels"):
-        for p in sorted((_ROOT / pkg).glob("*.py")):
-            text = p.read_bytes()
-            if b"jit" in text or f"{pkg}/{p.name}" in _CONSTANTS:
-                h.update(p.name.encode())
-                h.update(text)
-    return h.hexdigest()[:16]
-
-
-os.environ.setdefault(
-    "NUMBA_CACHE_DIR",
-    os.path.join(tempfile.gettempdir(), f"zenoh-arena-numba-{_source_digest()}"),
-)
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from vehicle import firmware, onboard, plant  # noqa: E402
-from vehicle import hummingbird as hb  # noqa: E402
-from vehicle.rotation import euler_to_quat, quat_to_euler  # noqa: E402
+import vehicle.jit  # noqa: F401  (the kernel cache directory)
+from vehicle import firmware, onboard, plant
+from vehicle import hummingbird as hb
+from vehicle.rotation import euler_to_quat, quat_to_euler
 
 
 def emergency_flight(

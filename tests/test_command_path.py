@@ -101,3 +101,36 @@ def test_commands_of_vehicles_taking_off_together_are_spread_over_the_ticks() ->
     assert all(59 <= c <= 61 for c in count.values()), count
     assert max(first.values()) - t0 <= period + 0.002
     assert max(per_tick) <= 10, max(per_tick)  # 50 / 8.3 ticks per period = 6 on average
+
+
+def test_a_ground_station_stall_keeps_each_vehicle_on_its_own_phase() -> None:
+    """After a 100 ms stall, one catch-up command goes out at once, and the commands then return
+    to the vehicle's own slot of the period: a stall must not line the vehicles up again."""
+    from arena.ground import Ground, MissionSpec
+
+    g = Ground(MissionSpec(), capacity=8)
+    t0 = 10.0
+    tracks = [g.add(f"v{i + 1:02d}", t0) for i in range(2)]
+    for tr in tracks:
+        g._takeoff(tr, t0)
+    period = float(g.op["period"][0])
+    sent: dict[str, list[float]] = {tr.vid: [] for tr in tracks}
+
+    def run(t_from: float, t_to: float) -> None:
+        for k in range(int(round((t_to - t_from) / 0.002))):
+            t = t_from + 0.002 * k
+            for tr, _ in g.step_commands(t):
+                sent[tr.vid].append(t)
+
+    run(t0, t0 + 0.5)
+    phase = {v: ts[-1] % period for v, ts in sent.items()}
+    assert abs(phase["v01"] - phase["v02"]) > 0.002  # on different ticks before the stall
+    n_before = {v: len(ts) for v, ts in sent.items()}
+    run(t0 + 0.6, t0 + 1.2)  # the ground station stalled for 100 ms
+    for v, ts in sent.items():
+        after = ts[n_before[v] :]
+        assert after[0] == pytest.approx(t0 + 0.6)  # the catch-up command
+        assert after[1] - after[0] > period / 2  # one catch-up only
+        for t in after[1:]:  # then its own slot again, to the 2 ms tick
+            d = (t % period - phase[v] + period / 2) % period - period / 2
+            assert abs(d) <= 0.0021, (v, t, d)

@@ -166,3 +166,33 @@ def test_running_in_chunks_is_the_same_run(record_diff):
     assert whole.fw["n_calibrations"].min() >= 1  # a calibration window completed in there
     for i in range(2):
         assert_same_vehicle(whole, i, parts, i, record_diff)
+
+
+def test_kernel_cache_follows_every_model_source(tmp_path):
+    """Numba re-validates a cached kernel against its own file only; the cache directory is keyed
+    by all model sources instead, so an edited callee (arena/offboard.py, called from arena/sim.py
+    and arena/ground.py kernels) or frozen constant gets fresh kernels, and code outside the
+    kernels (arena/launcher.py) does not force a recompile."""
+    import shutil
+
+    from vehicle import jit
+
+    root = jit._ROOT
+    for pkg in ("vehicle", "arena", "mocap", "channels"):
+        (tmp_path / pkg).mkdir()
+        for p in (root / pkg).glob("*.py"):
+            shutil.copy(p, tmp_path / pkg / p.name)
+    base = jit.source_digest(tmp_path)
+    assert base == jit.source_digest(root)
+    (tmp_path / "arena" / "launcher.py").write_text("# not a kernel\n")
+    assert jit.source_digest(tmp_path) == base
+    for edited in ("arena/offboard.py", "vehicle/hummingbird.py"):
+        f = tmp_path / edited
+        text = f.read_text()
+        f.write_text(text + "\n# edited\n")
+        assert jit.source_digest(tmp_path) != base, edited
+        f.write_text(text)
+    assert jit.cache_dir().endswith(jit.source_digest())
+    import os
+
+    assert os.environ["NUMBA_CACHE_DIR"]  # set for this process and every child it starts

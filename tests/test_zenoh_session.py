@@ -396,7 +396,8 @@ def test_arena_router_connect_links_two_routers(tmp_path) -> None:
         for proc in (b, a):
             if proc is not None:
                 _stop(proc)
-    assert b.returncode == 0 and a.returncode == 0, (b.returncode, a.returncode)
+    logs = {n: (tmp_path / f"{n}.log").read_text()[-2000:] for n in ("a", "b")}
+    assert b.returncode == 0 and a.returncode == 0, (b.returncode, a.returncode, logs)
 
 
 def test_router_config_connect() -> None:
