@@ -10,7 +10,8 @@ chromium. The test
    subscriber) and the page's fleet row and banner say it is lost, not its last phase,
 3. clicks "Occlude" for v01: v01's own telemetry (the test's Zenoh subscriber) shows it in the
    emergency hover, and the dashboard's state for it turns red within 1 s of the vehicle's entry,
-4. saves the screenshot (test-artifacts/dashboard.png, copied to docs/dashboard.png),
+4. saves the screenshot (test-artifacts/dashboard.png; with ARENA_UPDATE_DOCS=1 also
+   docs/dashboard.png, README's picture: a plain test run leaves the tree clean),
 5. clears the fault from the page: v01 is back under offboard control and its row blue.
 
 Waiting. Nothing here sleeps for a fixed time or retries: every step waits for the condition it
@@ -42,6 +43,7 @@ is the same select() the list calls.
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from collections import deque
@@ -340,7 +342,8 @@ def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
             finally:
                 browser.close()
         assert (ARTIFACTS / "dashboard.png").stat().st_size > 10_000
-        shutil.copyfile(ARTIFACTS / "dashboard.png", ROOT / "docs" / "dashboard.png")
+        if os.environ.get("ARENA_UPDATE_DOCS") == "1":
+            shutil.copyfile(ARTIFACTS / "dashboard.png", ROOT / "docs" / "dashboard.png")
     finally:
         if watcher is not None:
             watcher.close()
