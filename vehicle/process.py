@@ -78,7 +78,6 @@ RT_PRIORITY = int(os.environ.get("ARENA_RT_PRIORITY", "10"))  # SCHED_FIFO prior
 RESYNC_BEHIND = 0.02
 
 # inbox rows: (vehicle index, seq, 10 values, flag)
-CMD_COLS = 8  # idx, seq, c, p, q, r, mocap_ok, unused
 UPD_COLS = 13  # idx, seq, x, y, z, vx, vy, vz, phi, theta, psi, stationary, unused
 INBOX = 256
 
@@ -222,17 +221,12 @@ def spawn_position(vid: str) -> tuple[float, float]:
 
 
 @jit
-def step_hosted(fw, fp, ps, pp, alive, t, cmds, n_cmd, upds, n_upd, accepted) -> None:
-    """Inputs in (validated and counted by the firmware), then one onboard cycle per live vehicle.
+def step_hosted(fw, fp, ps, pp, alive, t, upds, n_upd) -> None:
+    """State updates in (validated and counted by the firmware), then one onboard cycle per live
+    vehicle. Commands do not pass here: :func:`accept_command` latches them on arrival.
 
     One compiled call for all hosted vehicles: passing whole arrays costs ~1 us, single records ~10.
     """
-    for j in range(n_cmd):
-        i = int(cmds[j, 0])
-        row = cmds[j]
-        accepted[j] = firmware.receive_command(
-            fw[i], fp[i], int(row[1]), row[2], row[3], row[4], row[5], row[6] > 0.5, t
-        )
     for j in range(n_upd):
         i = int(upds[j, 0])
         u = upds[j]
@@ -443,10 +437,8 @@ def telemetry_schedule(k: int) -> list[list[int]]:
 def warm_up() -> None:
     """Compile (or load from cache) the kernel before the clock starts."""
     fw, fp, ps, pp = new_fleet(["v01"])
-    cmds = np.zeros((INBOX, CMD_COLS))
     upds = np.zeros((INBOX, UPD_COLS))
-    acc = np.zeros(INBOX, dtype=np.bool_)
-    step_hosted(fw, fp, ps, pp, np.ones(1, np.bool_), 0.0, cmds, 0, upds, 0, acc)
+    step_hosted(fw, fp, ps, pp, np.ones(1, np.bool_), 0.0, upds, 0)
     accept_command(fw, fp, 0, 0, 0.0, 0.0, 0.0, 0.0, False, 0.0)
     pack_truth(ps, np.zeros((1, 10)))
     msg.encode(telemetry(Hosted("v01", 0), fw, 0.0, 0, 0))
@@ -571,9 +563,7 @@ def run(
 
     stop = SignalStop()
 
-    cmds = np.zeros((INBOX, CMD_COLS))
     upds = np.zeros((INBOX, UPD_COLS))
-    accepted = np.zeros(INBOX, dtype=np.bool_)
     truth_buf = np.zeros((k, 10))
     tel_buf = np.zeros(TEL_COLS)
     tel_sched = telemetry_schedule(k)
@@ -613,7 +603,7 @@ def run(
                     resyncs += 1
             t = steps * DT
             # ------------------------------------------------------------ inputs
-            n_cmd = n_upd = 0
+            n_upd = 0
             for i in live_idx:
                 h = hosted[i]
                 sub = upd_subs[i]
@@ -644,7 +634,7 @@ def run(
             # commands latched before this swap are used by this step; one latched in between
             # (the callback appends after latching) counts for the next step: never early
             used, pending = pending, []
-            step_hosted(fw, fp, ps, pp, alive, t, cmds, n_cmd, upds, n_upd, accepted)
+            step_hosted(fw, fp, ps, pp, alive, t, upds, n_upd)
             if used:
                 now_ns = time.time_ns()
                 for h, sent_ns in used:
