@@ -1,25 +1,21 @@
-"""The `arena` command line. Each subcommand lives in its own module, which exposes
-``register(subparsers)``; this file only collects them, so features can be added independently.
+"""The `arena` command line: every subcommand, collected in one parser.
 
-Errors in arguments or input files exit non-zero with one line naming what is wrong.
+Each subcommand lives in its module, which exposes ``register(subparsers)``. An error in an
+argument or an input file exits with status 2 and one line naming what is wrong.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 
-# modules that register subcommands, in the order they appear in --help
-COMMAND_MODULES = (
-    "arena.campaign.command",  # arena campaign run FILE --out DIR
-    "arena.commands",  # arena router | vehicle | mocap | offboard | inject | status | up
-    "dashboard.command",  # arena dashboard
-)
+from arena import commands
+from arena.campaign import command as campaign_command
+from channels.args import UsageError
+from dashboard import command as dashboard_command
 
-
-class UsageError(Exception):
-    """A bad argument or input file: reported as one line, exit status 2."""
+COMMAND_MODULES = (campaign_command, commands, dashboard_command)
+"""Modules that register subcommands, in the order they appear in --help."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,13 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="arena", description="zenoh-arena: a simulated Flying Machine Arena"
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    for name in COMMAND_MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name and name.startswith(exc.name):
-                continue  # that feature is not installed in this checkout
-            raise
+    for mod in COMMAND_MODULES:
         mod.register(sub)
     return parser
 
@@ -51,8 +41,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # `python -m arena.cli` runs this file as __main__: use the package module so that the
-    # UsageError subcommands raise is the one main() catches
-    from arena import cli
-
-    sys.exit(cli.main())
+    sys.exit(main())

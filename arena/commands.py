@@ -1,57 +1,32 @@
 """`arena` subcommands of the live fleet: router, vehicle, mocap, offboard, inject, status, up.
 
-Each is a thin shell over its module (vehicle.process, mocap.service, arena.ground, arena.faults,
-arena.launcher); the sessions connect to an explicit endpoint, multicast scouting off, loopback by
-default (principle 6).
+Each is a thin shell over its module (arena.vehicle_process, mocap.service, arena.ground,
+channels.faults, arena.launcher); the sessions connect to an explicit endpoint, multicast
+scouting off, loopback by default.
 """
 
 from __future__ import annotations
 
 import math
-import re
 import sys
 import time
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-_ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|ws|unixsock-stream)/\S+$")
-_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+from channels.args import DEFAULT_ENDPOINT, UsageError, arena_name, endpoints, vehicle_id
 
-
-def _usage(msg: str):
-    from arena.cli import UsageError
-
-    return UsageError(msg)
-
-
-def _endpoints(value: str | list[str] | None, what: str) -> list[str]:
-    if not value:
-        return []
-    vals = value if isinstance(value, list) else [value]
-    out = []
-    for v in vals:
-        for e in v.split(","):
-            e = e.strip()
-            if not _ENDPOINT.match(e):
-                raise _usage(f"--{what}: {e!r} is not a Zenoh endpoint (e.g. {DEFAULT_ENDPOINT})")
-            out.append(e)
-    return out
-
-
-def _arena_name(a: str) -> str:
-    if not _ID.match(a):
-        raise _usage(f"--arena: {a!r} must be 1-64 letters, digits, '_' or '-'")
-    return a
+_usage = UsageError
+_endpoints = endpoints
+_arena_name = arena_name
 
 
 def _tool_session(args):
     """A short-lived client session for a CLI tool: a one-line error if no router answers."""
     import zenoh
 
-    from channels import transport as live
+    from channels import session as zs
 
     eps = _endpoints(args.connect, "connect")
     try:
-        return live.open_session(connect=eps, timeout_ms=3000)
+        return zs.open_session(connect=eps, timeout_ms=3000)
     except zenoh.ZError:
         raise RouterUnreachable(f"no router answers on {', '.join(eps)}") from None
 
@@ -95,16 +70,14 @@ def _common(p, connect: bool = True) -> None:
 
 
 def cmd_router(args) -> int:
-    import os
-
-    from channels.session import fifo_priority, run_router
+    from channels.runtime import realtime, rt_priority
+    from channels.session import run_router
 
     listen = _endpoints(args.listen, "listen") or [DEFAULT_ENDPOINT]
     connect = _endpoints(args.connect, "connect")
-    # Every command crosses the router: its threads run under SCHED_FIFO at the priority of the
-    # other processes' Zenoh threads (vehicle.process.realtime), so a command is not queued behind
-    # ordinary work on a busy host (measured, 60 Hz one-way: p99 3-6 ms -> ~1 ms at load 3-4)
-    sched = fifo_priority(int(os.environ.get("ARENA_RT_PRIORITY", "10")) // 2)
+    # every command crosses the router: its threads run under SCHED_FIFO at the priority of the
+    # other processes' Zenoh threads, so a command is not queued behind ordinary work
+    sched = realtime(rt_priority() // 2)
     also = f", linking to {', '.join(connect)}" if connect else ""
     print(
         f"arena router: listening on {', '.join(listen)}{also} ({sched})",
@@ -120,44 +93,44 @@ def cmd_router(args) -> int:
 
 @_reports_router
 def cmd_vehicle(args) -> int:
-    from vehicle import process
+    from arena import vehicle_process
+    from channels.identity import auto_id, hosted_ids
+    from vehicle.errormodel import draw_fleet
 
     try:
-        first = process.auto_id() if args.id == "auto" else args.id
+        first = auto_id() if args.id == "auto" else args.id
     except ValueError as exc:  # a bad ARENA_ID_OFFSET
         raise _usage(f"--id auto: {exc}") from None
-    if not _ID.match(first):
-        raise _usage(f"--id: {first!r} must be 1-64 letters, digits, '_' or '-' (or auto)")
+    vehicle_id(first)
     if not 1 <= args.count <= 1000:
         raise _usage(f"--count must be in 1..1000, got {args.count}")
-    ids = process.hosted_ids(first, args.count)
-    bad = [i for i in ids if not _ID.match(i)]
-    if bad:
-        raise _usage(f"derived id {bad[0]!r} is not valid")
+    ids = hosted_ids(first, args.count)
+    for i in ids:
+        vehicle_id(i, "derived id")
     connect = _endpoints(args.connect, "connect")
     fwp = {}
     if args.cmd_timeout is not None:
         if not 0.005 <= args.cmd_timeout <= 2.0:
             raise _usage(f"--cmd-timeout must be in 0.005..2 s, got {args.cmd_timeout}")
         fwp["cmd_timeout"] = args.cmd_timeout
-    errors = process.draw_fleet(ids, _model(args.model), _seed(args.seed))
-    return process.run(
+    draws = draw_fleet(ids, _model(args.model), _seed(args.seed))
+    return vehicle_process.run(
         ids,
         connect,
         _arena_name(args.arena),
         duration=args.duration,
         firmware_params=fwp,
-        errors=errors,
+        draws=draws,
     )
 
 
 def _model(items: list[str] | None):
-    """The ``--model`` items as an arena.campaign.spec.Vehicle; a bad one is one UsageError line."""
-    from arena import errormodel
+    """The ``--model`` items as a vehicle.config.Vehicle; a bad one is one UsageError line."""
+    from vehicle import config
 
     try:
-        return errormodel.parse(items)
-    except errormodel.ModelError as exc:
+        return config.parse(items)
+    except config.ModelError as exc:
         raise _usage(str(exc)) from None
 
 
@@ -247,16 +220,16 @@ def cmd_offboard(args) -> int:
 
 @_reports_router
 def cmd_inject(args) -> int:
-    from arena import faults
+    from channels import fault_board, faults
 
     arena = _arena_name(args.arena)
-    kind = args.kind
+    kind = faults.from_cli(args.kind)
     target = args.target or ""
     if kind == "list":
         s = _tool_session(args)
         try:
             time.sleep(0.2)
-            fl = faults.fetch_faults(s, arena, timeout=1.0)
+            fl = fault_board.fetch_faults(s, arena, timeout=1.0)
         finally:
             s.close()
         if not fl:
@@ -264,7 +237,7 @@ def cmd_inject(args) -> int:
         for f in sorted(fl, key=lambda f: f.t):
             left = f.t + f.duration - time.time()
             print(
-                f"{f.id}  {f.kind:<13} {f.target or 'all':<8} "
+                f"{f.id}  {faults.cli_name(f.kind):<13} {f.target or 'all':<8} "
                 f"{'until cleared' if math.isinf(f.duration) else f'{left:.1f} s left'}"
                 f"  ({f.source})"
             )
@@ -273,8 +246,8 @@ def cmd_inject(args) -> int:
         if kind == "clear":
             # `clear` | `clear v03` | `clear occlude [v03]` | `clear --fault-id ID`
             ck, ct = "", target
-            if target in faults.KINDS:
-                ck, ct = target, args.extra or ""
+            if faults.from_cli(target) in faults.KINDS:
+                ck, ct = faults.from_cli(target), args.extra or ""
             ev = faults.make_clear(ck, ct, args.fault_id or "", source=args.source)
         else:
             if args.extra:
@@ -293,7 +266,7 @@ def cmd_inject(args) -> int:
         raise _usage(str(exc)) from None
     s = _tool_session(args)
     try:
-        heard = faults.publish(s, arena, ev, wait=2.0)  # wait for the routes, then put
+        heard = fault_board.publish(s, arena, ev, wait=2.0)  # wait for the routes, then put
         time.sleep(0.05)
     finally:
         s.close()
@@ -301,9 +274,10 @@ def cmd_inject(args) -> int:
         print("arena inject: warning: no service is listening for faults", file=sys.stderr)
     if isinstance(ev, faults.Fault):
         span = "until cleared" if math.isinf(ev.duration) else f"for {ev.duration:g} s"
-        print(f"fault {ev.id}: {ev.kind} {ev.target or 'all'} {span}")
+        print(f"fault {ev.id}: {faults.cli_name(ev.kind)} {ev.target or 'all'} {span}")
     else:
-        print("cleared " + (" ".join(x for x in (ev.kind, ev.target, ev.id) if x) or "all faults"))
+        what = (faults.cli_name(ev.kind), ev.target, ev.id)
+        print("cleared " + (" ".join(x for x in what if x) or "all faults"))
     return 0
 
 
@@ -495,24 +469,12 @@ def register(sub) -> None:
     p = sub.add_parser(
         "inject",
         help="inject or clear a fault",
-        description="kinds: mocap-outage, mocap-crash, occlude ID, cmd-cut ID, data-cut ID, "
-        "latency ID --ms M, loss ID --p P, kill ID; clear [KIND] [ID]; list",
+        description="kinds: mocap-outage, mocap-crash, occlusion ID, command-loss ID, "
+        "data-loss ID, latency ID --ms M, loss ID --p P, kill ID; clear [KIND] [ID]; list",
     )
-    p.add_argument(
-        "kind",
-        choices=(
-            "mocap-outage",
-            "mocap-crash",
-            "occlude",
-            "cmd-cut",
-            "data-cut",
-            "latency",
-            "loss",
-            "kill",
-            "clear",
-            "list",
-        ),
-    )
+    from channels.faults import KINDS, cli_name
+
+    p.add_argument("kind", choices=(*(cli_name(k) for k in KINDS), "clear", "list"))
     p.add_argument("target", nargs="?", default="", help="vehicle id (or, for clear, a kind)")
     p.add_argument("extra", nargs="?", default="", help="for clear KIND ID: the id")
     p.add_argument(

@@ -35,11 +35,14 @@ import numpy as np
 
 from arena import missions
 from arena import offboard as ob
-from arena.lifecycle import SignalStop, freeze_gc, undeclare_quietly
+from arena.pads import spawn_position
+from channels import fault_board, keys
 from channels import messages as msg
-from channels.pacing import Pacer
+from channels import session as zs
+from channels.link import LinkedPublisher, reset_link, set_link
+from channels.link import warm_up as warm_up_link
+from channels.runtime import Pacer, SignalStop, freeze_gc, realtime, rt_priority, undeclare_quietly
 from vehicle.jit import jit
-from vehicle.process import RT_PRIORITY, realtime, spawn_position
 
 WAIT, TAKEOFF, MISSION, LANDING, LANDED, GROUNDED = range(6)
 STAGES = ("wait", "takeoff", "mission", "landing", "landed", "grounded")
@@ -319,23 +322,13 @@ _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 
 def warm_up(g: Ground | None = None, frames=None, upd=None, due=None) -> None:
     """Compile (or load) every kernel the loop calls, before the first vehicle depends on it."""
-    from channels.transport import LinkedPublisher, set_link
-
     g = g or Ground(MissionSpec())
     frames = np.zeros((1, 9)) if frames is None else frames
     upd = np.zeros((1, 10)) if upd is None else upd
     due = np.zeros(1, dtype=np.bool_) if due is None else due
     ingest(g.os, g.op, frames, 0, 0.0, upd, due)
     g.step_commands(0.0)
-
-    class _Null:
-        def put(self, payload):
-            pass
-
-    lp = LinkedPublisher(_Null())
-    set_link(lp.link, loss=0.5, delay=0.001)
-    lp.put(b"x", 0.0)
-    lp.pump(1.0)
+    warm_up_link()
 
 
 def vehicle_of(key: str, marker: str) -> str:
@@ -354,12 +347,6 @@ def run(
     listen=None,
     log=sys.stderr,
 ) -> int:
-    import zenoh
-
-    from arena.faults import FaultBoard
-    from channels import transport as live
-    from channels.transport import LinkedPublisher, reset_link, set_link
-
     spec = spec or MissionSpec()
     g = Ground(spec)
     frames = np.zeros((4096, 9))
@@ -367,29 +354,22 @@ def run(
     due = np.zeros(4096, dtype=np.bool_)
     warm_up(g, frames, upd, due)
 
-    realtime(RT_PRIORITY // 2)  # Zenoh's threads inherit it: commands leave without queueing
-    session = live.open_session(connect=connect, listen=listen)
+    priority = rt_priority()
+    realtime(priority // 2)  # Zenoh's threads inherit it: commands leave without queueing
+    session = zs.open_session(connect=connect, listen=listen)
     # the mocap service's batches (one per frame, every visible vehicle), not the per-vehicle keys:
     # one decode per frame instead of one per vehicle, and no subscriber on the per-vehicle keys,
     # so the mocap service does not publish them for us
-    poses = session.declare_subscriber(live.pose_batch_key(arena), zenoh.handlers.FifoChannel(4096))
-    tels = session.declare_subscriber(
-        live.telemetry_key(arena, "*"), zenoh.handlers.FifoChannel(16384)
-    )
-    alive = session.liveliness().declare_subscriber(
-        live.alive_key(arena, "*"), zenoh.handlers.FifoChannel(1024), history=True
-    )
-    faults = FaultBoard(session, arena, serve=True)
-    token = live.declare_alive(session, arena, "offboard", role="offboard")
+    poses = zs.queue_subscriber(session, keys.batch(arena, keys.MOCAP_SOURCE, "mocap"), 4096)
+    tels = zs.queue_subscriber(session, keys.telemetry(arena, "*"), 16384)
+    alive = zs.liveliness_subscriber(session, keys.alive(arena, "vehicle", "*"))
+    faults = fault_board.FaultBoard(session, arena, serve=True)
+    token = zs.declare_alive(session, keys.alive(arena, "offboard", "offboard"))
 
     def attach(tr: Track) -> None:
         if tr.cmd_pub is None:
-            tr.cmd_pub = LinkedPublisher(
-                live.command_publisher(session, live.cmd_key(arena, tr.vid))
-            )
-            tr.upd_pub = LinkedPublisher(
-                live.data_publisher(session, live.update_key(arena, tr.vid))
-            )
+            tr.cmd_pub = LinkedPublisher(zs.command_publisher(session, keys.cmd(arena, tr.vid)))
+            tr.upd_pub = LinkedPublisher(zs.data_publisher(session, keys.update(arena, tr.vid)))
             apply_faults(tr)
 
     def apply_faults(tr: Track) -> None:
@@ -400,7 +380,7 @@ def run(
 
     stop = SignalStop()
     freeze_gc()
-    realtime(RT_PRIORITY // 2)  # below the vehicles' 800 Hz loops
+    realtime(priority // 2)  # below the vehicles' 800 Hz loops
     pacer = Pacer(0.002)
     n_cmd = n_upd = rejected = 0
     print(
@@ -419,7 +399,7 @@ def run(
                     vid = vehicle_of(str(s.key_expr), "vehicle")
                     if not vid:
                         continue
-                    if s.kind == zenoh.SampleKind.PUT:
+                    if zs.is_put(s):
                         attach(g.add(vid, t))
                     else:
                         g.remove(vid, t)

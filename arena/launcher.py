@@ -1,17 +1,16 @@
 """`arena up`: the whole live arena as separate OS processes, supervised.
 
 Router first (we wait until its port accepts connections), then the mocap service, the ground
-station, N vehicles (``--per-process K`` hosts K per process) and the dashboard if that module is
-installed. Every child runs in its own process group and is asked (Linux ``PR_SET_PDEATHSIG``) to
-receive SIGTERM if the launcher itself dies, so no orphan survives. A child that exits while the
-arena is up is reported on stderr with its exit status; Ctrl-C or SIGTERM stops every child (SIGTERM
-to its group, SIGKILL after a grace period).
+station, N vehicles (``--per-process K`` hosts K per process) and the dashboard. Every child runs
+in its own process group and is asked (Linux ``PR_SET_PDEATHSIG``) to receive SIGTERM if the
+launcher itself dies, so no orphan survives. A child that exits while the arena is up is reported
+on stderr with its exit status; Ctrl-C or SIGTERM stops every child (SIGTERM to its group,
+SIGKILL after a grace period).
 """
 
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 import os
 import signal
 import socket
@@ -20,7 +19,7 @@ import sys
 import time
 from dataclasses import dataclass
 
-from arena.lifecycle import SignalStop
+from channels.runtime import SignalStop
 
 GRACE = 5.0  # s between SIGTERM and SIGKILL on shutdown
 
@@ -45,9 +44,8 @@ class Child:
         return self.proc.pid if self.proc else -1
 
 
-# `python -m arena.cli` would run the CLI module as __main__, a second copy whose UsageError is
-# not the one subcommands raise; import it by name instead.
-ARENA = [sys.executable, "-c", "import sys; from arena.cli import main; sys.exit(main())"]
+ARENA = [sys.executable, "-m", "arena"]
+"""How `arena up` starts its children: ``ps`` shows ``python -m arena vehicle --id v03 ...``."""
 
 
 def arena_argv(*args: str) -> list[str]:
@@ -160,18 +158,11 @@ def plan(
             )
         )
         n += k
-    if dashboard and _has_dashboard():
+    if dashboard:
         kids.append(
             Child("dashboard", arena_argv("dashboard", "--port", str(dashboard_port), *common))
         )
     return kids
-
-
-def _has_dashboard() -> bool:
-    try:
-        return importlib.util.find_spec("dashboard.command") is not None
-    except (ImportError, ValueError):
-        return False
 
 
 def up(

@@ -177,6 +177,12 @@ def command_due(os, op, ms, t: float, cmd) -> bool:
     return True
 
 
+def set_feedforward(op, v) -> None:
+    """The drag the controller feeds forward (drag_lin, drag_quad) for OFFBOARD_PARAMS records,
+    one row or all, from a [vehicle] table (:meth:`vehicle.config.Vehicle.feedforward`)."""
+    op["drag_lin"], op["drag_quad"] = v.feedforward()
+
+
 def new(m: int = 1, **params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(state, params, mission) for M vehicles, missions hovering at 1 m."""
     return OFFBOARD_STATE.new(m), OFFBOARD_PARAMS.new(m, **params), MISSION.new(m)

@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from arena import faults  # noqa: E402
+from channels import fault_board  # noqa: E402
 from tests.live_helpers import LiveArena  # noqa: E402
 
 
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
             arena.pump()
             t_min = arena.tel[vid].t
             t_pub = time.monotonic()
-            f = faults.inject(arena.session, arena.arena, "cmd-cut", vid, source="test")
+            f = fault_board.inject(arena.session, arena.arena, "command_loss", vid, source="test")
             arena.wait(
                 lambda v=vid, t=t_min: _emergency_since(arena, v, t) is not None, 10.0, "takeover"
             )
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
             tel = arena.tel[vid]
             t_last_cmd = tel.t - tel.cmd_age
             onboard.append(tr.t - t_last_cmd)
-            faults.clear(arena.session, arena.arena, fault_id=f.id, source="test")
+            fault_board.clear(arena.session, arena.arena, fault_id=f.id, source="test")
             arena.wait(lambda v=vid: arena.tel[v].phase == "offboard", 10.0, "recovery")
             time.sleep(0.5)
         ob, wl = np.array(onboard) * 1e3, np.array(wall) * 1e3

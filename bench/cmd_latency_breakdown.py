@@ -42,8 +42,8 @@ import zenoh  # noqa: E402
 from bench.bench_fleet import cpu_window  # noqa: E402
 from channels import keys  # noqa: E402
 from channels import messages as msg  # noqa: E402
+from channels.runtime import realtime, rt_priority  # noqa: E402
 from tests.live_helpers import LiveArena  # noqa: E402
-from vehicle.process import RT_PRIORITY, realtime  # noqa: E402
 
 BURST_GAP_NS = 1_000_000  # commands closer than this left in the same 2 ms tick
 POS_BINS = ((0, 0), (1, 3), (4, 7), (8, 15), (16, 31), (32, 1 << 30))
@@ -146,7 +146,7 @@ def run_one(n: int, k: int, seconds: float, probe_s: float, mission: str) -> dic
         # (they do not inherit it): the probe's listener then receives a command as a vehicle
         # process's network thread would, without an 800 Hz loop beside it
         observe = arena.observe
-        arena.observe = lambda truth: (realtime(RT_PRIORITY // 2), observe(truth))
+        arena.observe = lambda truth: (realtime(rt_priority() // 2), observe(truth))
         ids = arena.start_fleet(n, mission, per_process=k, truth=False)
         arena.wait(lambda: arena.all_flying(ids, 0.5), 120.0, "fleet flying")
         time.sleep(2.0)  # every vehicle past its take-off ramp

@@ -16,12 +16,12 @@ link, which is what the fleet gets in peer mode.
                                          [--size 64 | --command] [--router thread|process]
 
 ``--one-way`` measures what the fleet's command latency measures, the same way, so the two can be
-compared: the sender is set up as the ground station (``channels.transport.open_session``, a
-client through the router, and ``channels.transport.command_publisher``: REAL_TIME, DROP, not
+compared: the sender is set up as the ground station (``channels.session.open_session``, a
+client through the router, and ``channels.session.command_publisher``: REAL_TIME, DROP, not
 express) and stamps each :class:`channels.messages.Command` with ``sent_ns = time.time_ns()``
 before encoding it (98 B on the wire, as the ground station's); the receiver is set up as the
 vehicle process and takes ``time.time_ns() - sent_ns`` once the command is decoded. Both
-processes take SCHED_FIFO as the fleet's do (``vehicle.process.realtime``, ``ARENA_RT_PRIORITY=0``
+processes take SCHED_FIFO as the fleet's do (``channels.runtime.realtime``, ``ARENA_RT_PRIORITY=0``
 turns it off). ``--rate`` sends at the fleet's 60 Hz per vehicle (default) rather than back to
 back, since an idle link's wake-ups are part of what a command pays; ``--rate 0`` is a ping-pong
 instead (the receiver echoes each command, the sender waits for the echo before the next), the
@@ -119,17 +119,17 @@ def ping(endpoint: str, mode: str, express: bool, n: int, warmup: int, payload: 
 
 
 def _fleet_priority() -> str:
-    from vehicle.process import RT_PRIORITY, realtime
+    from channels.runtime import realtime, rt_priority
 
-    return realtime(RT_PRIORITY // 2)  # as the vehicle and the ground station, before the session
+    return realtime(rt_priority() // 2)  # as the vehicle and the ground station, before the session
 
 
 def _command_pub(session, key: str, express: bool):
     """The fleet's command publisher, or the same QoS with ``express`` (written inline by the
     putting thread instead of by Zenoh's tx task)."""
-    from channels import transport as live
+    from channels import session as zs
 
-    return live.command_publisher(session, key, express=express)
+    return zs.command_publisher(session, key, express=express)
 
 
 def receiver(endpoint: str, mode: str, handler: str, express: bool, n: int, ready, out) -> None:
@@ -137,12 +137,13 @@ def receiver(endpoint: str, mode: str, handler: str, express: bool, n: int, read
     import zenoh
 
     from channels import messages
-    from channels import transport as live
-    from vehicle.process import DT, RT_PRIORITY, realtime
+    from channels import session as live
+    from channels.runtime import realtime, rt_priority
+    from vehicle.host import DT
 
     sched = _fleet_priority()
     lat: list[int] = []
-    with live.open_session(connect=[endpoint], mode=mode) as s:
+    with live.open_session(mode, connect=[endpoint]) as s:
         Command, decode = messages.Command, messages.decode
         if handler == "callback":
             import threading
@@ -167,7 +168,7 @@ def receiver(endpoint: str, mode: str, handler: str, express: bool, n: int, read
         else:
             sub = s.declare_subscriber(PING, zenoh.handlers.RingChannel(64))
             ready.set()
-            realtime(RT_PRIORITY)  # the step loop's own priority
+            realtime(rt_priority())  # the step loop's own priority
             t0, k, stopped = time.monotonic(), 0, False
             while len(lat) < n and not stopped:
                 k += 1
@@ -191,11 +192,11 @@ def receiver(endpoint: str, mode: str, handler: str, express: bool, n: int, read
 def sender(endpoint: str, mode: str, express: bool, rate: float, n: int, warmup: int, out) -> None:
     """The ground station's side: Command with sent_ns = time.time_ns(), encoded, put."""
     from channels import messages
+    from channels import session as live
     from channels import session as zs
-    from channels import transport as live
 
     sched = _fleet_priority()
-    with live.open_session(connect=[endpoint], mode=mode) as s:
+    with live.open_session(mode, connect=[endpoint]) as s:
         pub = _command_pub(s, PING, express)
         pingpong = rate <= 0
         # only a ping-pong listens to the echoes (an unread FIFO would block Zenoh's thread)

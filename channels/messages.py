@@ -13,6 +13,8 @@ from typing import Annotated
 
 import msgspec
 
+from vehicle import limits
+
 SCHEMA = 1
 """Bump when a field changes meaning; decoders refuse any other value."""
 
@@ -20,12 +22,12 @@ Seq = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
 Id = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")]
 Schema = Annotated[int, msgspec.Meta(ge=SCHEMA, le=SCHEMA)]
 
-# Physical bounds used both here and by the firmware's own input checks.
-MAX_THRUST = 100.0  # m/s^2, mass-normalised collective thrust c
-MAX_RATE = 50.0  # rad/s, commanded body rate
-MAX_SPEED = 50.0  # m/s
-MAX_ANGLE = math.pi  # rad
-MAX_POSITION = 1000.0  # m
+# The firmware's own input bounds (vehicle.limits), declared as the message ranges too
+MAX_THRUST = limits.MAX_THRUST
+MAX_RATE = limits.MAX_RATE
+MAX_SPEED = limits.MAX_SPEED
+MAX_ANGLE = limits.MAX_ANGLE
+MAX_POSITION = limits.MAX_POSITION
 
 Thrust = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_THRUST)]
 Rate = Annotated[float, msgspec.Meta(ge=-MAX_RATE, le=MAX_RATE)]

@@ -1,46 +1,21 @@
-"""The Zenoh session factory and the few declaration helpers every arena process uses.
+"""The one Zenoh module of the arena: sessions, the router, publishers, subscribers, liveliness.
 
-Facts measured against eclipse-zenoh 1.10.2 (Python) that shape this module:
+Every arena process reaches Zenoh through these names. The choices they encode (the figures behind
+them are in docs/live.md):
 
-- A router is just ``zenoh.open`` with ``mode: "router"``: no ``zenohd`` binary is needed, and a
-  stock ``zenohd`` can take its place on the same endpoint.
-- ``scouting/delay`` (default 500 ms) makes a router's ``open`` (and, in some set-ups, a peer's)
-  take half a second; with multicast off there is nothing to wait for, so :func:`open_session`
-  sets it to 0 (open 1-13 ms; close 1-6 ms).
-- Two *peers* connected to the same router only exchange data once gossip scouting has let them
-  connect to each other directly; with gossip off they receive nothing from each other. Gossip only
-  travels over sessions already established, so it stays on (it is not a network broadcast).
-  Clients route everything through the router and need no scouting at all.
-- A client cannot open without a reachable router (``connect/timeout_ms`` 0 by default fails at
-  once; -1 waits for one). Once open, it reconnects by itself after the router restarts, retrying
-  per ``connect/retry`` (default 1 s doubling to 4 s); :func:`open_session` sets a faster retry.
-- A peer or router opens even when its connect endpoints are absent and keeps retrying in the
-  background.
-- Liveliness: a process killed with SIGKILL closes its TCP socket, so its tokens vanish in ~2 ms; a
-  frozen process (SIGSTOP, dead host, partition) is noticed only when its link lease expires
-  (``transport/link/tx/lease``, 10 s by default, announced by the watched process).
-- ``Publisher.matching_status`` returns a ``MatchingStatus`` object that is always truthy; read
-  ``.matching`` (see :func:`wait_matching`).
-- ``ZBytes`` is not a buffer: call ``sample.payload.to_bytes()`` before ``msgspec`` decoding.
-- Dropping the Python object of a liveliness token, publisher or channel-handler subscriber
-  undeclares it at once: keep a reference for as long as it must live. (Subscribers and
-  queryables with a *callback* handler run in the background until undeclared or the session
-  closes.)
-- ``Config.get_json(key)`` returns JSON *text*; ``json.loads`` it.
-- A plain Python callable handler runs on a separate Python thread ("indirect"); calling the Zenoh
-  API from it (put, get, declare, close) works. ``Callback(..., indirect=False)`` runs on the
-  network thread: a ``get`` inside it stalls until its timeout, and ``session.close()`` inside it
-  deadlocks. We use channel handlers (RingChannel/FifoChannel) drained by our own loops, except
-  where the arrival itself matters, with ``indirect=False`` and no Zenoh call but ``put``: the
-  vehicle's command subscriber (the firmware accepts a command as it arrives) and the mocap
-  service's truth subscriber (it notes the arrival time). Such a callback takes the GIL, so it
-  never runs in the middle of a compiled step, and waits for it while the loop runs Python.
-- SCHED_FIFO helps the tail, not the median (60 Hz one-way Command through a router process,
-  measured with bench/zenoh_ping.py --one-way at load 3-4): p50 0.55-0.65 ms either way, p99
-  3-6 ms -> ~1 ms with the router's threads under SCHED_FIFO too. A back-to-back ping-pong timed
-  the same way: p50 0.09 ms with normal scheduling, 0.25-0.27 ms with SCHED_FIFO.
-
-Never carry a session across ``fork``: use the ``spawn`` start method or separate programs.
+- Processes are **clients** of one router (``mode: "client"``): everything goes through it, so a
+  dead router is a dead link, which is the fail-safe's business. A client waits a bounded time
+  for its router at start-up and reconnects by itself after a restart (:data:`RECONNECT_RETRY`).
+- The router is the Python API in router mode: no ``zenohd`` binary is needed, and a stock
+  ``zenohd`` can take its place on the same endpoint.
+- Multicast scouting is off and every endpoint is explicit; a peer or router with no ``listen``
+  binds to loopback only (safe by default).
+- High-rate streams are dropped under congestion, never queued, and not ``express``: an express
+  put writes inline and costs the caller several times more for no latency gain on loopback.
+- Never carry a session across ``fork``: use the ``spawn`` start method or separate programs.
+- ``Publisher.matching_status`` is an object; ``.matching`` is the boolean. ``ZBytes`` is not a
+  buffer: call ``payload.to_bytes()``. Keep a reference to every token, publisher and
+  channel-handler subscriber for as long as it must live: dropping it undeclares it.
 """
 
 from __future__ import annotations
@@ -54,18 +29,20 @@ from typing import Any
 
 import zenoh
 
+from channels.args import DEFAULT_ENDPOINT as LOOPBACK_ROUTER
+
 MODES = ("client", "peer", "router")
 
-DEFAULT_ROUTER_PORT = 7447
-LOOPBACK_ROUTER = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+CONNECT_TIMEOUT_MS = 10_000
+"""How long a client waits for its router at start-up before ``zenoh.ZError``."""
 
-# Client reconnect after a router restart: first retry after 100 ms, backing off to 1 s.
 RECONNECT_RETRY: dict[str, Any] = {
     "period_init_ms": 100,
     "period_max_ms": 1000,
     "period_increase_factor": 2,
 }
+"""Client reconnect after a router restart: first retry after 100 ms, backing off to 1 s."""
 
 MSGPACK = zenoh.Encoding("application/msgpack")
 """Encoding declared on our publishers so generic tools can tell what the bytes are."""
@@ -75,7 +52,7 @@ def _set(config: zenoh.Config, key: str, value: Any) -> None:
     config.insert_json5(key, json.dumps(value))
 
 
-def _endpoints(value: Iterable[str]) -> list[str]:
+def _endpoints(value: Iterable[str] | str) -> list[str]:
     eps = [value] if isinstance(value, str) else list(value)
     for ep in eps:
         if not isinstance(ep, str) or "/" not in ep:
@@ -84,13 +61,21 @@ def _endpoints(value: Iterable[str]) -> list[str]:
 
 
 def make_config(
-    mode: str = "peer",
+    mode: str = "client",
     connect: list[str] | None = None,
     listen: list[str] | None = None,
     scouting: bool = False,
     config_file: str | None = None,
+    timeout_ms: int | None = None,
 ) -> zenoh.Config:
-    """Build the :class:`zenoh.Config` that :func:`open_session` opens (see there)."""
+    """The :class:`zenoh.Config` that :func:`open_session` opens.
+
+    The base is ``config_file`` if given, else the file named by ``ZENOH_CONFIG`` if set, else
+    zenoh's defaults. Then ``mode`` is set, ``connect``/``listen`` replace the file's when not
+    None, and multicast scouting is off unless ``scouting=True``. Without a config file, a peer or
+    router with no ``listen`` binds to loopback only, and every mode gets a fast reconnect. A
+    client waits ``timeout_ms`` (default :data:`CONNECT_TIMEOUT_MS`) for its router.
+    """
     if mode not in MODES:
         raise ValueError(f"invalid mode {mode!r}: expected one of {MODES}")
     from_file = config_file is not None or bool(
@@ -108,62 +93,45 @@ def make_config(
     if listen is not None:
         _set(config, "listen/endpoints", _endpoints(listen))
     elif not from_file:
-        # Safe by default (ARCHITECTURE principle 6): zenoh's defaults listen on every interface.
         if mode == "router":
             _set(config, "listen/endpoints", [LOOPBACK_ROUTER])
         elif mode == "peer":
             _set(config, "listen/endpoints", [LOOPBACK_ANY_PORT])
     _set(config, "scouting/multicast/enabled", bool(scouting))
     if not scouting:
-        # Nothing to scout for on multicast, so don't spend 500 ms in open() waiting for replies.
+        # nothing to scout for, so open() does not wait 500 ms for replies
         _set(config, "scouting/delay", 0)
-    # Gossip stays enabled: peers behind a router need it to find each other (see module doc).
+    # gossip stays on: peers behind a router need it to find each other
     if not from_file:
         _set(config, "connect/retry", RECONNECT_RETRY)
+    if mode == "client":
+        _set(config, "connect/timeout_ms", CONNECT_TIMEOUT_MS if timeout_ms is None else timeout_ms)
     return config
 
 
 def open_session(
-    mode: str = "peer",
+    mode: str = "client",
     connect: list[str] | None = None,
     listen: list[str] | None = None,
+    *,
+    timeout_ms: int | None = None,
     scouting: bool = False,
     config_file: str | None = None,
 ) -> zenoh.Session:
-    """Open a Zenoh session; arguments given here override whatever the config file says.
+    """Open a Zenoh session (a client by default; see :func:`make_config`).
 
-    The base config is ``config_file`` if given, else the file named by the ``ZENOH_CONFIG``
-    environment variable if set, else zenoh's defaults. Then ``mode`` (client|peer|router) is set,
-    ``connect``/``listen`` endpoints replace the file's when not None, and multicast scouting is off
-    unless ``scouting=True`` (tests and the arena use explicit endpoints; multicast would let two
-    test runs, or two arenas on one LAN, join each other). Without a config file, a peer or router
-    with no ``listen`` given binds to loopback only, and every mode gets a fast connect retry.
-
-    A client raises ``zenoh.ZError`` at once if no router answers on ``connect``.
+    A client raises ``zenoh.ZError`` if no router answers on ``connect`` within ``timeout_ms``.
     """
-    return zenoh.open(make_config(mode, connect, listen, scouting, config_file))
+    return zenoh.open(make_config(mode, connect, listen, scouting, config_file, timeout_ms))
 
 
 def router_config(listen: list[str] | str, connect: list[str] | str | None = None) -> zenoh.Config:
-    """Config of an in-process router listening on ``listen`` (multicast scouting off) and, if
-    ``connect`` is given, linking to the routers there (a multi-host mesh: each host's processes
-    use their own router, and the routers carry the traffic between hosts)."""
+    """Config of an in-process router listening on ``listen`` and, if ``connect`` is given,
+    linking to the routers there (a multi-host mesh: each host's processes use their own router,
+    and the routers carry the traffic between hosts)."""
     return make_config(
         "router", connect=None if not connect else _endpoints(connect), listen=_endpoints(listen)
     )
-
-
-def fifo_priority(priority: int) -> str:
-    """SCHED_FIFO ``priority`` for the calling thread and the threads it starts from now on (0:
-    leave ordinary scheduling); what it did, for the log. The router's twin of
-    ``vehicle.process.realtime``, which the other arena processes use, without its imports."""
-    if priority <= 0 or not hasattr(os, "sched_setscheduler"):
-        return "normal scheduling"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except OSError:
-        return "normal scheduling (SCHED_FIFO not permitted)"
-    return f"SCHED_FIFO {priority}"
 
 
 def run_router(
@@ -174,14 +142,13 @@ def run_router(
     ready: Callable[[], object] | None = None,
     config_file: str | None = None,
 ) -> None:
-    """Run a Zenoh router (the Python API in router mode, no zenohd) until stopped.
+    """Run a Zenoh router until stopped.
 
     Blocks until ``stop`` is set or, when called from the main thread, SIGTERM/SIGINT arrives.
     ``ready`` (e.g. ``event.set``) is called once the router listens. ``connect`` links it to other
-    routers; it opens whether or not they answer yet and keeps retrying (``connect/retry``), so
-    the routers of a mesh can start in any order and a lost link comes back by itself. The session
-    is closed on return, which drops every client's link (their liveliness tokens disappear at
-    once).
+    routers; it opens whether or not they answer yet and keeps retrying, so the routers of a mesh
+    can start in any order. Closing it on return drops every client's link (their liveliness
+    tokens disappear at once).
     """
     stop = stop if stop is not None else threading.Event()
     previous: dict[int, Any] = {}
@@ -237,29 +204,24 @@ def start_router_thread(
 # --- publishers --------------------------------------------------------------------------------
 
 
-def command_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """Publisher for the command channel: newest-wins, lowest latency.
+def command_publisher(session: zenoh.Session, key: str, express: bool = False) -> zenoh.Publisher:
+    """The command channel: real-time priority, dropped (never queued) under congestion.
 
-    ``express=True`` sends each message at once instead of batching it; ``Priority.REAL_TIME`` puts
-    it ahead of telemetry and state updates on a shared link; ``CongestionControl.DROP`` drops it
-    rather than block the 60 Hz loop when the link is congested (a late command is worse than a
-    missing one: the next one is 17 ms away and sequence numbers expose the gap).
+    A late command is worse than a missing one: the next is 17 ms away and sequence numbers show
+    the gap. ``express`` is for benchmarks only (see the module docstring).
     """
     return session.declare_publisher(
         key,
         encoding=MSGPACK,
-        express=True,
+        express=express,
         priority=zenoh.Priority.REAL_TIME,
         congestion_control=zenoh.CongestionControl.DROP,
     )
 
 
 def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """Publisher for the data channel (state updates, events): every message should arrive.
-
-    ``Reliability.RELIABLE`` and ``CongestionControl.BLOCK`` make the sender wait for queue space
-    rather than drop; ``Priority.DATA`` (the default priority) keeps it behind commands.
-    """
+    """The data channel (state updates, events): reliable, the sender waits for queue space
+    rather than drop; behind commands in priority."""
     return session.declare_publisher(
         key,
         encoding=MSGPACK,
@@ -269,12 +231,31 @@ def data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     )
 
 
+def stream_publisher(session: zenoh.Session, key: str, express: bool = False) -> zenoh.Publisher:
+    """Latest-value streams (truth, poses, telemetry): dropped under congestion, never blocking
+    an 800 Hz loop."""
+    return session.declare_publisher(
+        key,
+        encoding=MSGPACK,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.DATA_HIGH,
+        express=express,
+    )
+
+
+def matching(publisher: zenoh.Publisher) -> bool:
+    """True when some subscriber matches this publisher (a ~1-2 us query: poll it at a few Hz,
+    not per message); True as well if the publisher cannot tell."""
+    try:
+        return bool(publisher.matching_status.matching)
+    except Exception:
+        return True
+
+
 def wait_matching(entity: zenoh.Publisher | zenoh.Querier, timeout: float = 5.0) -> bool:
     """Wait until a publisher (or querier) has a matching subscriber (queryable); True if it does.
 
-    Used at start-up and in tests so the first message is not published into the void while the
-    subscription is still propagating. Note ``matching_status`` is an object; ``.matching`` is the
-    boolean.
+    Used at start-up and in tests so the first message is not put before the routes exist.
     """
     done = threading.Event()
     if entity.matching_status.matching:
@@ -292,25 +273,32 @@ def wait_matching(entity: zenoh.Publisher | zenoh.Querier, timeout: float = 5.0)
 def latest_subscriber(
     session: zenoh.Session, key: str, capacity: int = 1
 ) -> zenoh.Subscriber[zenoh.Handler[zenoh.Sample]]:
-    """Subscriber keeping only the newest ``capacity`` samples (a RingChannel).
-
-    For latest-value streams (commands, mocap poses, telemetry for display): a slow reader never
-    blocks Zenoh's network thread, old samples are dropped. Drain with :func:`drain_latest` or
-    ``try_recv()`` from your own loop.
-    """
+    """A subscriber keeping only the newest ``capacity`` samples (a RingChannel): a slow reader
+    never blocks Zenoh's network thread. Drain with :func:`drain_latest` or ``try_recv()``."""
     return session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
 
 
 def queue_subscriber(
     session: zenoh.Session, key: str, capacity: int = 1024
 ) -> zenoh.Subscriber[zenoh.Handler[zenoh.Sample]]:
-    """Subscriber delivering every sample in order (a FifoChannel of ``capacity``).
+    """A subscriber delivering every sample in order (a FifoChannel of ``capacity``).
 
-    For streams where each message matters (events, recording). When the queue is full, Zenoh's
-    network thread *blocks* until the reader catches up, stalling every other delivery on that
-    session: size ``capacity`` for the worst burst and keep reading.
+    When the queue is full, Zenoh's network thread *blocks* until the reader catches up, stalling
+    every other delivery on that session: size ``capacity`` for the worst burst and keep reading.
     """
     return session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity))
+
+
+def callback_subscriber(
+    session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample], None]
+) -> zenoh.Subscriber:
+    """A subscriber whose ``callback`` runs on Zenoh's network thread as each sample arrives.
+
+    For where the arrival itself matters (the vehicle latches a command as a radio interrupt
+    would; the mocap service notes when a truth arrived). The callback holds the GIL, so it never
+    runs in the middle of a compiled step; it must not call the Zenoh API except ``put``.
+    """
+    return session.declare_subscriber(key, zenoh.handlers.Callback(callback, indirect=False))
 
 
 def drain_latest(sub: zenoh.Subscriber[zenoh.Handler[zenoh.Sample]]) -> zenoh.Sample | None:
@@ -327,7 +315,8 @@ def drain_latest(sub: zenoh.Subscriber[zenoh.Handler[zenoh.Sample]]) -> zenoh.Sa
 def declare_alive(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
     """Declare a liveliness token: it lives as long as the session (and its link) does.
 
-    Keep the returned object referenced; ``undeclare()`` or closing the session withdraws it.
+    A process killed with SIGKILL closes its socket, so its tokens vanish within milliseconds; a
+    frozen one is noticed only when its link lease expires (10 s by default).
     """
     return session.liveliness().declare_token(key)
 
@@ -335,7 +324,7 @@ def declare_alive(session: zenoh.Session, key: str) -> zenoh.LivelinessToken:
 def liveliness_subscriber(
     session: zenoh.Session, key: str, history: bool = True, capacity: int = 1024
 ) -> zenoh.Subscriber[zenoh.Handler[zenoh.Sample]]:
-    """Subscribe to tokens appearing (``SampleKind.PUT``) and disappearing (``SampleKind.DELETE``).
+    """Tokens appearing (``SampleKind.PUT``) and disappearing (``SampleKind.DELETE``).
 
     ``history=True`` also reports tokens alive before the subscription. A FIFO so no transition is
     lost. Treat PUT as idempotent: around declaration time the same token can be reported twice.
@@ -349,6 +338,11 @@ def alive_keys(session: zenoh.Session, key: str, timeout: float = 2.0) -> set[st
     """Keys of the liveliness tokens currently alive matching ``key`` (a one-off query)."""
     replies = session.liveliness().get(key, timeout=timeout)
     return {str(r.ok.key_expr) for r in replies if r.ok is not None}
+
+
+def is_put(sample: zenoh.Sample) -> bool:
+    """A liveliness sample that announces a token (False: one that went away)."""
+    return sample.kind == zenoh.SampleKind.PUT
 
 
 # --- queries --------------------------------------------------------------------------------------
@@ -375,28 +369,3 @@ def query(
     if errors:
         raise QueryFailed(f"{selector}: {errors}")
     return samples
-
-
-def _main(argv: list[str] | None = None) -> None:
-    import argparse
-
-    parser = argparse.ArgumentParser(description="Run an in-process Zenoh router (no zenohd).")
-    parser.add_argument(
-        "--listen", "-l", action="append", help=f"endpoint (default {LOOPBACK_ROUTER})"
-    )
-    parser.add_argument(
-        "--connect", "-c", action="append", help="another router's endpoint to link to"
-    )
-    parser.add_argument("--config", help="zenoh config file (JSON5)")
-    args = parser.parse_args(argv)
-    listen = args.listen or [LOOPBACK_ROUTER]
-    run_router(
-        listen,
-        connect=args.connect,
-        ready=lambda: print("router ready", *listen, flush=True),
-        config_file=args.config,
-    )
-
-
-if __name__ == "__main__":
-    _main()

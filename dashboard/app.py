@@ -22,8 +22,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from arena import faults
-from channels import keys
+from channels import fault_board, faults, keys
 from channels import messages as msg
 from dashboard import state as st
 from dashboard.panels import Panels
@@ -142,7 +141,7 @@ class Dashboard:
 
         def go() -> None:
             try:
-                f = faults.inject(
+                f = fault_board.inject(
                     self.session, self.arena, kind, target, duration, source="dashboard", **kw
                 )
             except faults.BadFault as exc:
@@ -156,7 +155,7 @@ class Dashboard:
     def clear(self, kind: str = "", target: str = "", fault_id: str = "") -> None:
         def go() -> None:
             try:
-                c = faults.clear(
+                c = fault_board.clear(
                     self.session, self.arena, kind, target, fault_id, source="dashboard"
                 )
             except faults.BadFault as exc:
@@ -173,7 +172,7 @@ class Dashboard:
         print(f"arena dashboard: {text}", file=sys.stderr)
 
     def _fetch_active(self) -> None:
-        for f in faults.fetch_faults(self.session, self.arena, timeout=0.5):
+        for f in fault_board.fetch_faults(self.session, self.arena, timeout=0.5):
             self.table.apply(f)
             self.fleet.log.add_event(f, action="active")
 
@@ -309,7 +308,7 @@ def open_dashboard_session(connect: str | None, timeout: float = 30.0) -> zenoh.
     warned = False
     while True:
         try:
-            return zs.open_session("client", connect=[endpoint])
+            return zs.open_session("client", connect=[endpoint], timeout_ms=1000)
         except zenoh.ZError as exc:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"no Zenoh router answers on {endpoint}: {exc}") from None

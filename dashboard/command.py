@@ -10,6 +10,8 @@ import signal
 import sys
 import threading
 
+from channels.args import UsageError, arena_name
+
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 
 
@@ -34,13 +36,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from arena.cli import UsageError
-    from channels import keys
-
-    try:
-        keys.check_id(args.arena, "arena")
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+    arena_name(args.arena)
     if not (0 <= args.port <= 65535):
         raise UsageError(f"--port must be 0..65535, got {args.port}")
     if not (1.0 <= args.rate <= 240.0):

@@ -20,7 +20,12 @@ NO_VEHICLE = "(none)"
 PLOT_RATE = 4.0  # Hz: uPlot redraws are the browser's costliest panel update
 NOTIFY_COOLDOWN = 10.0  # s: at most one emergency notification per vehicle in this time
 PER_VEHICLE_ACTIONS = ("Occlude", "Cmd cut", "Data cut", "Kill", "Clear")
-_KIND_OF = {"Occlude": "occlude", "Cmd cut": "cmd-cut", "Data cut": "data-cut", "Kill": "kill"}
+_KIND_OF = {
+    "Occlude": "occlusion",
+    "Cmd cut": "command_loss",
+    "Data cut": "data_loss",
+    "Kill": "kill",
+}  # buttons -> channels.faults kinds
 
 
 def _hex(rgb) -> str:
@@ -273,12 +278,12 @@ class Panels:
         which = ev.target.value
         d = self._dur()
         if which == "Mocap outage":
-            self.dash.inject("mocap-outage", "", d)
+            self.dash.inject("mocap_outage", "", d)
         elif which == "Mocap crash":
-            self.dash.inject("mocap-crash", "", d)
+            self.dash.inject("mocap_crash", "", d)
         elif which == "Occlude all":
             for vid in self.dash.fleet.ids():
-                self.dash.inject("occlude", vid, d)
+                self.dash.inject("occlusion", vid, d)
         elif which == "Clear all":
             self.dash.clear()
 

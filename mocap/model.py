@@ -58,3 +58,10 @@ def measure(ms, mp, pos, quat, out) -> bool:
     out[6] = bz
     ms.seq += 1
     return True
+
+
+def set_noise(mp, v) -> None:
+    """Fill one MOCAP_PARAMS record's measurement noise from a [vehicle] table
+    (:class:`vehicle.config.Vehicle`): what the simulator and the live service measure with."""
+    mp["pos_noise"] = v.mocap_pos_noise
+    mp["att_noise"] = math.radians(v.mocap_att_noise_deg)

@@ -6,11 +6,11 @@ and tick), runs :func:`mocap.model.measure` for all of them in one compiled call
 clock and publishes one :class:`channels.messages.MocapBatch` per frame (one put for the fleet);
 the per-vehicle :class:`channels.messages.MocapPose` keys are published as well, but only for those
 some subscriber (the dashboard, a campaign recorder) is listening to. Faults come from
-:mod:`arena.faults`: ``occlude <id>`` hides one vehicle, ``mocap-outage`` hides all,
-``mocap-crash`` silences the whole service (as when the commercial mocap software crashed in
+:mod:`channels.faults`: ``occlusion <id>`` hides one vehicle, ``mocap_outage`` hides all,
+``mocap_crash`` silences the whole service (as when the commercial mocap software crashed in
 Orléans, Sec. VI).
 
-Timing (ARCHITECTURE.md, "Time"):
+Timing:
 
 * **Faults act at the next frame.** The fault board is polled every frame (about 1 us when nothing
   changed, measured), so an event that has reached the service before frame k is honoured in
@@ -36,12 +36,12 @@ import zlib
 
 import numpy as np
 
-from arena.lifecycle import SignalStop, freeze_gc, undeclare_quietly
+from channels import fault_board, keys
 from channels import messages as msg
-from channels.pacing import Pacer
-from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure
+from channels import session as zs
+from channels.runtime import Pacer, SignalStop, freeze_gc, realtime, rt_priority, undeclare_quietly
+from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure, set_noise
 from vehicle.jit import jit
-from vehicle.process import RT_PRIORITY, realtime
 from vehicle.rng import seed_state
 
 TRUTH_TIMEOUT = 0.1  # s without truth: the vehicle is gone, no frames for it
@@ -96,13 +96,14 @@ def measure_all(ms, mp, pos, quat, have, out, seen) -> None:
             seen[i] = measure(ms[i], mp[i], pos[i], quat[i], out[i])
 
 
-class Fleet:
-    """Per-vehicle mocap records, grown as vehicles appear (``ids`` in order of appearance)."""
+class Subjects:
+    """The tracked subjects: per-vehicle mocap records, grown as vehicles appear (``ids`` in
+    order of appearance)."""
 
     def __init__(self, capacity: int = 16, model=None):
         self.ids: list[str] = []
         self.index: dict[str, int] = {}
-        self.model = model  # arena.campaign.spec.Vehicle: its mocap noise; None = MOCAP_PARAMS'
+        self.model = model  # a vehicle.config.Vehicle: its mocap noise; None = MOCAP_PARAMS'
         self._alloc(capacity)
 
     def _alloc(self, cap: int) -> None:
@@ -135,19 +136,8 @@ class Fleet:
             self.index[vid] = i
             self.ms["rng"][i] = seed_state(zlib.crc32(vid.encode()) & 0x7FFFFFFF, 2)
             if self.model is not None:
-                from arena.errormodel import set_mocap
-
-                set_mocap(self.mp[i], self.model)
+                set_noise(self.mp[i], self.model)
         return i
-
-
-def vehicle_of(key: str) -> str:  # kept for callers of the per-vehicle truth keys
-    """arena/<arena>/vehicle/<id>/truth -> id"""
-    parts = key.split("/")
-    try:
-        return parts[parts.index("vehicle") + 1]
-    except (ValueError, IndexError):
-        return ""
 
 
 def run(
@@ -159,18 +149,13 @@ def run(
     log=sys.stderr,
     model=None,
 ) -> int:
-    """Serve poses until stopped. ``model`` (an arena.campaign.spec.Vehicle, `arena mocap
+    """Serve poses until stopped. ``model`` (a vehicle.config.Vehicle, `arena mocap
     --model`) sets the measurement noise, as the simulator takes it from a campaign's [vehicle];
     None keeps MOCAP_PARAMS' 0.1 mm / 0.1 deg (Sec. II-C)."""
-    import zenoh
-
-    from arena.faults import FaultBoard
-    from channels import transport as live
-
-    fleet = Fleet(model=model)
+    fleet = Subjects(model=model)
     measure_all(fleet.ms, fleet.mp, fleet.pos, fleet.quat, fleet.have, fleet.out, fleet.seen)
-    realtime(RT_PRIORITY // 2)  # as the vehicles (vehicle.process.realtime), Zenoh's threads too
-    session = live.open_session(connect=connect, listen=listen)
+    realtime(rt_priority() // 2)  # as the vehicles' Zenoh threads
+    session = zs.open_session(connect=connect, listen=listen)
     # Truth arrives through a callback on Zenoh's network thread, which notes the arrival time
     # (for ClockMap) and queues the bytes for the frame loop: a channel handler would give only
     # the time the loop drains it, up to a whole frame later and phase-locked to the loop.
@@ -180,24 +165,22 @@ def run(
     def _on_truth(sample) -> None:
         inbox.append((mono(), sample.payload.to_bytes()))
 
-    sub = session.declare_subscriber(
-        live.truth_batch_key(arena, "*"), zenoh.handlers.Callback(_on_truth, indirect=False)
-    )
-    batch_pub = live.stream_publisher(session, live.pose_batch_key(arena))
+    sub = zs.callback_subscriber(session, keys.batch(arena, "*", "truth"), _on_truth)
+    batch_pub = zs.stream_publisher(session, keys.batch(arena, keys.MOCAP_SOURCE, "mocap"))
     pubs: dict[str, object] = {}  # per-vehicle pose publishers
     listened: set[int] = set()  # vehicles whose per-vehicle pose key has a subscriber
     slots: dict[tuple, np.ndarray] = {}  # a batch's ids -> their fleet slots
     clocks: dict[tuple, ClockMap] = {}  # a batch's ids -> its publisher's clock
-    faults = FaultBoard(session, arena, serve=True)
-    token = live.declare_alive(session, arena, "mocap", role="mocap")
+    faults = fault_board.FaultBoard(session, arena, serve=True)
+    token = zs.declare_alive(session, keys.alive(arena, "mocap", "mocap"))
 
     def apply_faults() -> bool:
         """Fault table -> mocap state of every known vehicle; True while crashed."""
         tab = faults.table
-        fleet.ms["outage"] = tab.any("mocap-outage")
+        fleet.ms["outage"] = tab.any("mocap_outage")
         for vid, i in fleet.index.items():
-            fleet.ms["visible"][i] = not tab.any("occlude", vid)
-        return tab.any("mocap-crash")
+            fleet.ms["visible"][i] = not tab.any("occlusion", vid)
+        return tab.any("mocap_crash")
 
     stop = SignalStop()
     freeze_gc()
@@ -265,8 +248,8 @@ def run(
                 frames += int(seen.size)
             if k % 50 == 1:  # 4 Hz: who listens to the per-vehicle keys
                 for vid in fleet.ids[len(pubs) :]:
-                    pubs[vid] = live.stream_publisher(session, live.pose_key(arena, vid))
-                listened = {i for i, vid in enumerate(fleet.ids) if live.matching(pubs[vid])}
+                    pubs[vid] = zs.stream_publisher(session, keys.mocap(arena, vid))
+                listened = {i for i, vid in enumerate(fleet.ids) if zs.matching(pubs[vid])}
             if listened:
                 for i in seen:
                     if i not in listened:

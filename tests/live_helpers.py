@@ -16,7 +16,7 @@ import zenoh
 from arena.launcher import ARENA, wait_port
 from channels import keys
 from channels import messages as msg
-from channels import transport as live
+from channels import session as zs
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -134,7 +134,7 @@ class LiveArena:
     def observe(self, truth: bool = True) -> None:
         """Subscribe to every vehicle's telemetry (and truth, unless truth=False: a benchmark
         should not spend the CPU it measures on decoding 200 Hz poses)."""
-        self.session = live.open_session(connect=[self.endpoint])
+        self.session = zs.open_session(connect=[self.endpoint])
         self._tel = self.session.declare_subscriber(
             keys.telemetry(self.arena, "*"), zenoh.handlers.FifoChannel(100_000)
         )

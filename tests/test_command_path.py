@@ -16,7 +16,6 @@ from live_helpers import LiveArena
 from channels import keys
 from channels import messages as msg
 from channels import session as zs
-from channels import transport as live
 
 ARENA = "cmdpath"
 
@@ -50,7 +49,7 @@ def test_one_command_accepted_then_used_both_latencies_reported(vehicle) -> None
     a = vehicle
     tel0 = a.tel["v01"]
     assert math.isinf(tel0.cmd_accept_ms) and math.isnan(tel0.cmd_latency_ms)  # none yet
-    pub = live.command_publisher(a.session, keys.cmd(ARENA, "v01"))
+    pub = zs.command_publisher(a.session, keys.cmd(ARENA, "v01"))
     assert zs.wait_matching(pub, 10.0)
     seq = int(time.time() * 1000)
     _send(pub, seq)

@@ -329,7 +329,7 @@ def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
                 )
                 assert delay < 1.0, f"the dashboard turned v01 red {delay:.3f} s after its entry"
                 wait_dom(page, '#arena-dashboard-state[data-banner="emergency"]', "red banner")
-                wait_text(page, "arena-event-log", "[dashboard] inject occlude v01")
+                wait_text(page, "arena-event-log", "[dashboard] inject occlusion v01")
 
                 # 5. clear from the page: v01 back under offboard control, row blue
                 click(page, "v01", "Clear")

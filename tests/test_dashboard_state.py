@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from arena import faults
+from channels import faults
 from channels.messages import Telemetry, Transition, Truth
 from dashboard import panels
 from dashboard import state as st
@@ -179,18 +179,18 @@ def test_trail_follows_estimate_without_truth():
 
 def test_event_log_records_every_source_once():
     log = st.EventLog()
-    f = faults.make_fault("occlude", "v01", 2.0, source="dashboard")
+    f = faults.make_fault("occlusion", "v01", 2.0, source="dashboard")
     assert log.add_event(f)
     assert not log.add_event(f)  # our own injection coming back on the fault keys
-    g = faults.make_fault("mocap-outage", source="cli")
+    g = faults.make_fault("mocap_outage", source="cli")
     assert log.add_event(g)
     c = faults.make_clear(target="v01", source="campaign")
     assert log.add_event(c) and not log.add_event(c)
     lines = log.lines()
     assert len(lines) == 3
     assert "[campaign] clear" in lines[0] and "v01" in lines[0]
-    assert "[cli] inject mocap-outage all" in lines[1]
-    assert "[dashboard] inject occlude v01 for 2 s" in lines[2]
+    assert "[cli] inject mocap_outage all" in lines[1]
+    assert "[dashboard] inject occlusion v01 for 2 s" in lines[2]
     assert lines[2][:2].isdigit() and lines[2][2] == ":"  # starts with the time
     log.add_event(faults.make_clear(source="cli"))
     assert log.lines(1)[0].endswith("[cli] clear all")

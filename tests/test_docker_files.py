@@ -171,7 +171,7 @@ def test_compose_services_and_commands_are_real_arena_subcommands():
 
 
 def test_vehicle_replicas_get_distinct_ids_without_editing():
-    from vehicle.process import auto_id
+    from channels.identity import auto_id
 
     svc = load_compose()["services"]["vehicle"]
     args = build_parser().parse_args(svc["command"][1:])
@@ -186,39 +186,39 @@ def test_vehicle_replicas_get_distinct_ids_without_editing():
 
 
 def test_auto_id_offset(monkeypatch):
-    from vehicle import process
+    from channels import identity
 
     replica = "zenoh-arena-air-vehicle-3"
-    monkeypatch.delenv(process.ID_OFFSET_ENV, raising=False)
-    assert process.auto_id(replica, resolve=False) == "v03"
-    assert process.auto_id(replica, resolve=False, offset=16) == "v19"
-    monkeypatch.setenv(process.ID_OFFSET_ENV, "16")
-    assert process.auto_id(replica, resolve=False) == "v19"
-    assert process.auto_id(replica, resolve=False, offset=0) == "v03"  # the argument wins
+    monkeypatch.delenv(identity.ID_OFFSET_ENV, raising=False)
+    assert identity.auto_id(replica, resolve=False) == "v03"
+    assert identity.auto_id(replica, resolve=False, offset=16) == "v19"
+    monkeypatch.setenv(identity.ID_OFFSET_ENV, "16")
+    assert identity.auto_id(replica, resolve=False) == "v19"
+    assert identity.auto_id(replica, resolve=False, offset=0) == "v03"  # the argument wins
     # the PTR path (compose's DNS names the replica) takes the offset too
     monkeypatch.setattr(
-        process, "_replica_name", lambda host: f"{replica}.zenoh-arena-air_default."
+        identity, "replica_name", lambda host: f"{replica}.zenoh-arena-air_default."
     )
-    assert process.auto_id("3f2a9b1c0d4e") == "v19"
+    assert identity.auto_id("3f2a9b1c0d4e") == "v19"
     # a name without a replica number is unique already: no offset
-    monkeypatch.setattr(process, "_replica_name", lambda host: "")
-    assert process.auto_id("3f2a9b1c0d4e") == "3f2a9b1c0d4e"
+    monkeypatch.setattr(identity, "replica_name", lambda host: "")
+    assert identity.auto_id("3f2a9b1c0d4e") == "3f2a9b1c0d4e"
     for bad in ("-1", "x", "1.5", "10000"):
-        monkeypatch.setenv(process.ID_OFFSET_ENV, bad)
-        with pytest.raises(ValueError, match=process.ID_OFFSET_ENV):
-            process.auto_id(replica, resolve=False)
-    monkeypatch.setenv(process.ID_OFFSET_ENV, "")
-    assert process.auto_id(replica, resolve=False) == "v03"
+        monkeypatch.setenv(identity.ID_OFFSET_ENV, bad)
+        with pytest.raises(ValueError, match=identity.ID_OFFSET_ENV):
+            identity.auto_id(replica, resolve=False)
+    monkeypatch.setenv(identity.ID_OFFSET_ENV, "")
+    assert identity.auto_id(replica, resolve=False) == "v03"
 
 
 def test_a_bad_id_offset_is_one_line_from_the_cli(monkeypatch, capsys):
     from arena import cli
-    from vehicle import process
+    from channels import identity
 
-    monkeypatch.setenv(process.ID_OFFSET_ENV, "x")
+    monkeypatch.setenv(identity.ID_OFFSET_ENV, "x")
     assert cli.main(["vehicle", "--id", "auto", "--connect", "tcp/127.0.0.1:9"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and process.ID_OFFSET_ENV in err[0], err
+    assert len(err) == 1 and identity.ID_OFFSET_ENV in err[0], err
 
 
 def test_zenohd_override_runs_the_stock_router_of_our_zenoh_version():
@@ -286,18 +286,19 @@ def test_vehicles_host_links_its_router_to_the_ground_host():
 def test_two_hosts_of_twelve_get_distinct_ids_and_pads(monkeypatch):
     """Both hosts' replicas are numbered 1..12; the vehicles host's offset keeps ids and spawn pads
     apart."""
-    from vehicle import process
+    from arena import pads
+    from channels import identity
 
     env = load_compose(VEHICLES)["services"]["vehicle"]["environment"]
-    offset = interpolate(env[process.ID_OFFSET_ENV], {})
-    assert interpolate(env[process.ID_OFFSET_ENV], {process.ID_OFFSET_ENV: "32"}) == "32"
-    monkeypatch.delenv(process.ID_OFFSET_ENV, raising=False)
-    ground = [process.auto_id(f"zenoh-arena-vehicle-{n}", resolve=False) for n in range(1, 13)]
-    monkeypatch.setenv(process.ID_OFFSET_ENV, offset)
-    air = [process.auto_id(f"zenoh-arena-air-vehicle-{n}", resolve=False) for n in range(1, 13)]
+    offset = interpolate(env[identity.ID_OFFSET_ENV], {})
+    assert interpolate(env[identity.ID_OFFSET_ENV], {identity.ID_OFFSET_ENV: "32"}) == "32"
+    monkeypatch.delenv(identity.ID_OFFSET_ENV, raising=False)
+    ground = [identity.auto_id(f"zenoh-arena-vehicle-{n}", resolve=False) for n in range(1, 13)]
+    monkeypatch.setenv(identity.ID_OFFSET_ENV, offset)
+    air = [identity.auto_id(f"zenoh-arena-air-vehicle-{n}", resolve=False) for n in range(1, 13)]
     assert ground == [f"v{n:02d}" for n in range(1, 13)]
     assert len(set(ground + air)) == 24, air
-    assert len({process.spawn_position(v) for v in ground + air}) == 24
+    assert len({pads.spawn_position(v) for v in ground + air}) == 24
 
 
 def test_dockerfile_one_image_for_every_role():

@@ -14,6 +14,7 @@ import msgspec
 import pytest
 
 from arena.launcher import ARENA
+from channels import fault_board
 from tests.live_helpers import ROOT, LiveArena, impact_speed
 
 TAKEOFF = 60.0  # s allowed for start-up (compile/cache load), 2 s calibration and the climb
@@ -22,13 +23,12 @@ TAKEOFF = 60.0  # s allowed for start-up (compile/cache load), 2 s calibration a
 @pytest.fixture(scope="module", autouse=True)
 def compiled():
     """Compile (or load) every live kernel once, before processes race to do it."""
-    from arena import ground
+    from arena import ground, vehicle_process
     from mocap import service
-    from vehicle import process
 
-    process.warm_up()
+    vehicle_process.warm_up()
     ground.warm_up()
-    f = service.Fleet()
+    f = service.Subjects()
     service.measure_all(f.ms, f.mp, f.pos, f.quat, f.have, f.out, f.seen)
 
 
@@ -125,9 +125,9 @@ def test_killed_vehicle_leaves_status_others_fly_on(arena):
         time.sleep(0.02)
     assert sorted(r["id"] for r in rows) == ["v01", "v03"]
     # the fault API's kill does the same from inside the vehicle process
-    from arena import faults
+    from channels import fault_board
 
-    faults.inject(arena.session, arena.arena, "kill", "v03", source="test")
+    fault_board.inject(arena.session, arena.arena, "kill", "v03", source="test")
     t0 = time.monotonic()
     while "v03" in [r["id"] for r in fleet_status(arena.session, arena.arena, listen_s=0.0)]:
         assert time.monotonic() - t0 < 2.0, "v03 still listed 2 s after the kill fault"
@@ -235,48 +235,46 @@ def test_bad_payloads_rejected_counted_nothing_crashes(arena):
 
 
 def test_cmd_cut_fault_emergency_then_clear_back_to_offboard(arena):
-    from arena import faults
 
     ids = _fly(arena, 2, "hover")
     t0 = {v: arena.clock(v) for v in ids}
-    f = faults.inject(arena.session, arena.arena, "cmd-cut", "v01", source="test")
+    f = fault_board.inject(arena.session, arena.arena, "command_loss", "v01", source="test")
     arena.wait(
         lambda: arena.entered("v01", "emergency_hover", t0["v01"], "command_timeout"),
         5.0,
         "v01 emergency",
     )
     # a late joiner sees the fault in the listing
-    listed = faults.fetch_faults(arena.session, arena.arena, timeout=1.0)
+    listed = fault_board.fetch_faults(arena.session, arena.arena, timeout=1.0)
     assert [x.id for x in listed] == [f.id]
     time.sleep(0.5)
     assert arena.tel["v01"].phase != "offboard"
     assert not arena.entered("v02", "emergency_hover", t0["v02"])  # only v01's link is cut
-    faults.clear(arena.session, arena.arena, fault_id=f.id, source="test")
+    fault_board.clear(arena.session, arena.arena, fault_id=f.id, source="test")
     arena.wait(
         lambda: arena.entered("v01", "offboard", t0["v01"], "cause_cleared"), 5.0, "v01 back"
     )
     assert arena.truth["v01"][-1].z > 0.5  # recovered in the air
-    assert faults.fetch_faults(arena.session, arena.arena, timeout=1.0) == []
+    assert fault_board.fetch_faults(arena.session, arena.arena, timeout=1.0) == []
     # added latency on the command link is applied inside the sender's transport
-    f = faults.inject(arena.session, arena.arena, "latency", "v02", delay=0.03, source="test")
+    f = fault_board.inject(arena.session, arena.arena, "latency", "v02", delay=0.03, source="test")
     arena.wait(lambda: arena.tel["v02"].cmd_latency_ms > 25.0, 5.0, "30 ms more latency")
     assert arena.tel["v02"].phase == "offboard"
-    faults.clear(arena.session, arena.arena, fault_id=f.id, source="test")
+    fault_board.clear(arena.session, arena.arena, fault_id=f.id, source="test")
     arena.wait(lambda: arena.tel["v02"].cmd_latency_ms < 25.0, 5.0, "latency back to normal")
 
 
 def test_occlusion_outage_and_mocap_crash_recover(arena):
-    from arena import faults
 
     ids = _fly(arena, 2, "hover")
     t0 = arena.clock("v02")
-    faults.inject(arena.session, arena.arena, "occlude", "v02", 0.5, source="test")
+    fault_board.inject(arena.session, arena.arena, "occlusion", "v02", 0.5, source="test")
     arena.wait(lambda: arena.entered("v02", "emergency_hover", t0, "mocap_lost"), 5.0, "v02 em.")
     arena.wait(lambda: arena.entered("v02", "offboard", t0), 5.0, "v02 recovered")
     assert not arena.entered("v01", "emergency_hover", t0)
-    for kind in ("mocap-outage", "mocap-crash"):  # a crash silences the service entirely
+    for kind in ("mocap_outage", "mocap_crash"):  # a crash silences the service entirely
         t0 = {v: arena.clock(v) for v in ids}
-        faults.inject(arena.session, arena.arena, kind, "", 0.6, source="test")
+        fault_board.inject(arena.session, arena.arena, kind, "", 0.6, source="test")
         arena.wait(
             lambda t0=t0: all(
                 arena.entered(v, "emergency_hover", t0[v], "mocap_lost") for v in ids
@@ -293,19 +291,18 @@ def test_occlusion_outage_and_mocap_crash_recover(arena):
 
 
 def test_data_cut_lands_with_regular_controller(arena):
-    from arena import faults
 
     _fly(arena, 2, "hover")
     t0 = arena.clock("v01")
     n0 = len(arena.truth["v01"])
-    f = faults.inject(arena.session, arena.arena, "data-cut", "v01", source="test")
+    f = fault_board.inject(arena.session, arena.arena, "data_loss", "v01", source="test")
     # telemetry from v01 stops; the ground station lands it normally (Sec. III)
     arena.wait(lambda: arena.truth["v01"][-1].z == 0.0, 15.0, "v01 landed")
     arena.pump()
     descent = arena.truth["v01"][n0:]
     s = impact_speed(descent)
     assert s < 1.0, [(round(x.t, 3), round(x.z, 3), round(x.vz, 2)) for x in descent[-60:]]
-    faults.clear(arena.session, arena.arena, fault_id=f.id, source="test")
+    fault_board.clear(arena.session, arena.arena, fault_id=f.id, source="test")
     arena.wait(
         lambda: arena.tel["v01"].t > 0 and arena.tel["v01"].update_age < 0.5,
         10.0,
@@ -361,30 +358,30 @@ def test_router_killed_fail_safe_then_resume(arena):
 
 
 def test_fault_table_set_clear_expire_and_link_state():
-    from arena import faults
+    from channels import faults
 
     tab = faults.FaultTable()
-    a = faults.make_fault("occlude", "v03", 1.5, t=100.0)
-    b = faults.make_fault("cmd-cut", "v01", t=100.0)
+    a = faults.make_fault("occlusion", "v03", 1.5, t=100.0)
+    b = faults.make_fault("command_loss", "v01", t=100.0)
     c = faults.make_fault("latency", "v01", delay=0.05, jitter=0.01, link="both", t=100.0)
-    d = faults.make_fault("mocap-outage", "", 3.0, t=100.0)
+    d = faults.make_fault("mocap_outage", "", 3.0, t=100.0)
     for f in (a, b, c, d):
         tab.apply(f)
     tab.apply(b)  # a repeated event is harmless
     assert len(tab.active()) == 4
-    assert tab.any("occlude", "v03") and not tab.any("occlude", "v01")
-    assert tab.any("mocap-outage", "v07")  # a global fault applies to every vehicle
+    assert tab.any("occlusion", "v03") and not tab.any("occlusion", "v01")
+    assert tab.any("mocap_outage", "v07")  # a global fault applies to every vehicle
     assert tab.link_state("v01", "cmd") == dict(down=True, delay=0.05, jitter=0.01, loss=0.0)
     assert tab.link_state("v01", "data") == dict(down=False, delay=0.05, jitter=0.01, loss=0.0)
     assert tab.link_state("v02", "cmd") == dict(down=False, delay=0.0, jitter=0.0, loss=0.0)
     tab.expire(now=101.0)
     assert len(tab.active()) == 4
     tab.expire(now=101.6)  # the occlusion (1.5 s) is over
-    assert not tab.any("occlude", "v03")
-    tab.apply(faults.make_clear(kind="cmd-cut"))
-    assert not tab.any("cmd-cut", "v01") and tab.any("latency", "v01")
+    assert not tab.any("occlusion", "v03")
+    tab.apply(faults.make_clear(kind="command_loss"))
+    assert not tab.any("command_loss", "v01") and tab.any("latency", "v01")
     tab.apply(b)  # a cleared fault arriving late does not come back
-    assert not tab.any("cmd-cut", "v01")
+    assert not tab.any("command_loss", "v01")
     tab.apply(faults.make_clear())
     assert tab.active() == []
 
@@ -393,23 +390,23 @@ def test_fault_table_set_clear_expire_and_link_state():
     "args, match",
     [
         (("teleport", "v01"), "unknown fault kind"),
-        (("occlude", ""), "needs a vehicle id"),
-        (("mocap-outage", "v01"), "whole arena"),
-        (("occlude", "v01", -1.0), "duration"),
-        (("occlude", "v/01"), "target"),
+        (("occlusion", ""), "needs a vehicle id"),
+        (("mocap_outage", "v01"), "whole arena"),
+        (("occlusion", "v01", -1.0), "duration"),
+        (("occlusion", "v/01"), "target"),
         (("latency", "v01"), "latency needs"),
         (("loss", "v01"), "probability"),
     ],
 )
 def test_bad_faults_refused(args, match):
-    from arena import faults
+    from channels import faults
 
     with pytest.raises(faults.BadFault, match=match):
         faults.make_fault(*args)
 
 
 def test_fault_events_round_trip_and_garbage_refused():
-    from arena import faults
+    from channels import faults
 
     f = faults.make_fault("loss", "v02", 2.0, loss=0.3, source="dashboard")
     assert faults.decode_event(faults.encode(f)) == f
@@ -431,7 +428,7 @@ class _Sink:
 
 
 def test_linked_publisher_applies_delay_loss_and_outage():
-    from channels.transport import LinkedPublisher, reset_link, set_link
+    from channels.link import LinkedPublisher, reset_link, set_link
 
     sink = _Sink()
     lp = LinkedPublisher(sink, clock=lambda: 0.0)
@@ -458,7 +455,8 @@ def test_linked_publisher_applies_delay_loss_and_outage():
 
 
 def test_hosted_ids_spawn_pads_and_auto_id():
-    from vehicle.process import auto_id, hosted_ids, spawn_position
+    from arena.pads import spawn_position
+    from channels.identity import auto_id, hosted_ids
 
     assert hosted_ids("v01", 3) == ["v01", "v02", "v03"]
     assert hosted_ids("v09", 2) == ["v09", "v10"]
@@ -473,9 +471,9 @@ def test_hosted_ids_spawn_pads_and_auto_id():
 @pytest.mark.parametrize(
     "argv",
     [
-        ["inject", "occlude"],
+        ["inject", "occlusion"],
         ["inject", "mocap-outage", "v01"],
-        ["inject", "occlude", "v01", "--for", "0"],
+        ["inject", "occlusion", "v01", "--for", "0"],
         ["vehicle", "--count", "0"],
         ["vehicle", "--id", "bad/id"],
         ["vehicle", "--connect", "localhost:7447"],

@@ -13,11 +13,13 @@ import time
 import numpy as np
 import pytest
 
-from arena import cli, errormodel, faults
+from arena import cli
 from arena.campaign import analytic
 from arena.launcher import ARENA, plan
+from channels import fault_board
 from tests.live_helpers import ROOT, LiveArena
 from tests.test_live_fleet import compiled  # noqa: F401 (compile the kernels once, first)
+from vehicle import config, errormodel
 
 TAKEOFF = 60.0  # s allowed for start-up (compile/cache load), 2 s calibration and the climb
 MODEL = "campaigns/paper_fig5.toml"  # its [vehicle]: Hummingbird drag, hub height, motor lag...
@@ -82,19 +84,20 @@ def test_model_items_file_then_keys_and_per_vehicle_draws():
     """A campaign file gives its [vehicle]; key=value items override it in order. Each vehicle's
     draw depends on (seed, id) only, so packing vehicles into processes changes nothing."""
     from arena.campaign import spec
-    from vehicle import process
 
-    v = errormodel.parse([MODEL, "gyro_noise=0", "offboard_drag=[0.3, 0.0]"])
+    v = config.parse([MODEL, "gyro_noise=0", "offboard_drag=[0.3, 0.0]"])
     ref = spec.load(MODEL).vehicle
     assert v.rotor_drag == ref.rotor_drag and v.hub_height == ref.hub_height
     assert v.gyro_noise == 0.0 and v.feedforward() == (0.3, 0.0)
-    assert errormodel.parse(errormodel.as_items(ref)) == ref
-    a = process.draw_fleet(["v01", "v02", "v03"], ref, seed=7)
-    b = process.draw_fleet(["v03"], ref, seed=7)
-    assert np.array_equal(a[2][1], b[0][1]) and np.array_equal(a[2][2], b[0][2])
-    assert not np.array_equal(a[0][2], a[1][2])
-    assert not np.array_equal(a[0][2], process.draw_fleet(["v01"], ref, seed=8)[0][2])
-    assert np.all(np.abs(a[0][1]) < 5 * ref.gyro_bias_sigma) and np.any(a[0][1] != 0.0)
+    assert config.parse(config.as_items(ref)) == ref
+    a = errormodel.draw_fleet(["v01", "v02", "v03"], ref, seed=7)
+    b = errormodel.draw_fleet(["v03"], ref, seed=7)
+    assert np.array_equal(a[2].gyro_bias, b[0].gyro_bias)
+    assert np.array_equal(a[2].gamma, b[0].gamma)
+    assert not np.array_equal(a[0].gamma, a[1].gamma)
+    assert not np.array_equal(a[0].gamma, errormodel.draw_fleet(["v01"], ref, seed=8)[0].gamma)
+    assert np.all(np.abs(a[0].gyro_bias) < 5 * ref.gyro_bias_sigma)
+    assert np.any(a[0].gyro_bias != 0.0)
     # `arena up --model` hands the items to the vehicles (with the seed) and the ground station
     kids = {k.name: k.argv for k in plan(2, 7999, dashboard=False, model=[MODEL], seed=4)}
     for name in ("offboard", "vehicle v01", "vehicle v02"):
@@ -110,13 +113,14 @@ def test_live_plant_rows_are_the_simulators():
     builds for that trial, field for field, except the gyro bias, which the vehicle process
     applies once its power-on calibration ends."""
     from arena.campaign import runner, spec
-    from vehicle import process
+    from vehicle import host
 
     c = spec.load(MODEL)
     b, trials = runner.build(c, ideal_too=True)
     for t in (trials[0], trials[-1]):  # a "model" and an "ideal" trial
-        v = c.vehicle if t.variant == "model" else errormodel.IDEAL_VEHICLE
-        _, _, _, pp = process.new_fleet(["v01"], None, [(v, t.gyro_bias, t.gamma)])
+        v = c.vehicle if t.variant == "model" else config.IDEAL_VEHICLE
+        draw = errormodel.ErrorDraw(v, np.asarray(t.gyro_bias), np.asarray(t.gamma))
+        _, _, _, pp = host.new_fleet([(0.0, 0.0)], [1], None, [draw])
         sim_row = b.pp[t.index]
         for name in sim_row.dtype.names:
             want = np.zeros(3) if name == "gyro_bias" else sim_row[name]
@@ -144,7 +148,7 @@ def test_vehicle_with_a_model_flies_its_drag_trim_an_ideal_one_flies_level(arena
     """Two arenas, one vehicle each, the same circle at 2 m/s: the one started with the paper's
     error model (and a ground station feeding its drag forward) leans into its airspeed by the
     drag trim of arena.campaign.analytic.trim_pitch; the ideal one does not lean at all."""
-    model = errormodel.parse([MODEL])
+    model = config.parse([MODEL])
     trim = analytic.trim_pitch(model, SPEED)
     assert math.degrees(trim) > 4.0  # a lean the test can tell from level
     circle = ("--mission", "circle", "--speed", str(SPEED), "--radius", str(RADIUS))
@@ -193,8 +197,8 @@ def test_killed_vehicle_falls_and_powers_on_again_on_the_floor(arenas):
     time.sleep(1.0)
     a.pump()
     where = {v: (a.truth[v][-1].x, a.truth[v][-1].y) for v in ids}
-    f1 = faults.inject(a.session, a.arena, "kill", "v01", source="test")
-    faults.inject(a.session, a.arena, "kill", "v02", 3.0, source="test")
+    f1 = fault_board.inject(a.session, a.arena, "kill", "v01", source="test")
+    fault_board.inject(a.session, a.arena, "kill", "v02", 3.0, source="test")
     t_kill = time.monotonic()
 
     def listed() -> set[str]:
@@ -210,7 +214,7 @@ def test_killed_vehicle_falls_and_powers_on_again_on_the_floor(arenas):
     for v in ("v01", "v02"):  # powered off: silent
         assert len(a.truth[v]) == n_truth[v] and len(a.tel_history[v]) == n_tel[v], v
     assert a.alive("v01"), a.log("v01")
-    faults.clear(a.session, a.arena, fault_id=f1.id, source="test")
+    fault_board.clear(a.session, a.arena, fault_id=f1.id, source="test")
     a.wait(lambda: {"v01", "v02"} <= listed(), 10.0, "v01, v02 back in liveliness")
     assert time.monotonic() - t_kill > 2.5  # v02's kill held its 3 s
     for v in ("v01", "v02"):

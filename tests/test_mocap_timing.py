@@ -17,9 +17,9 @@ import pytest
 import zenoh
 from live_helpers import LiveArena
 
-from arena import faults
+from channels import fault_board, faults, keys
 from channels import messages as msg
-from channels import transport as live
+from channels import session as zs
 
 ARENA = "timing"
 IDS = ["v01", "v02"]
@@ -34,7 +34,7 @@ def mocap(tmp_path) -> Iterator[tuple[LiveArena, zenoh.Session]]:
     try:
         a.start_router()
         a.start("mocap", "mocap")
-        session = live.open_session(connect=[a.endpoint])
+        session = zs.open_session(connect=[a.endpoint])
         yield a, session
     finally:
         if session is not None:
@@ -47,7 +47,7 @@ def _truth_publisher(session: zenoh.Session):
     INTERACTIVE_HIGH): Zenoh keeps one session's messages of one priority in order, router
     included, so a truth put after a fault event reaches the mocap service after it."""
     return session.declare_publisher(
-        live.truth_batch_key(ARENA, IDS[0]),
+        keys.batch(ARENA, IDS[0], "truth"),
         congestion_control=zenoh.CongestionControl.BLOCK,
         priority=zenoh.Priority.INTERACTIVE_HIGH,
         reliability=zenoh.Reliability.RELIABLE,
@@ -97,7 +97,7 @@ class FakeVehicle:
 
 def _frames(session: zenoh.Session):
     return session.declare_subscriber(
-        live.pose_batch_key(ARENA), zenoh.handlers.FifoChannel(100_000)
+        keys.batch(ARENA, keys.MOCAP_SOURCE, "mocap"), zenoh.handlers.FifoChannel(100_000)
     )
 
 
@@ -149,8 +149,8 @@ def test_occlusion_takes_effect_at_the_next_frame(mocap) -> None:
         veh.publish()
         _wait_marker(sub, 0.0, "start-up")
         for rnd in range(1, 6):
-            occlude = faults.make_fault("occlude", "v01", source="test")
-            faults.publish(session, ARENA, occlude)
+            occlude = faults.make_fault("occlusion", "v01", source="test")
+            fault_board.publish(session, ARENA, occlude)
             veh.marker = 10.0 * rnd
             veh.publish()
             first, _ = _wait_marker(sub, veh.marker, f"occlude round {rnd}")
@@ -160,7 +160,9 @@ def test_occlusion_takes_effect_at_the_next_frame(mocap) -> None:
                 assert "v01" not in f.ids, rnd
                 assert "v02" in f.ids, rnd
 
-            faults.publish(session, ARENA, faults.make_clear("occlude", "v01", source="test"))
+            fault_board.publish(
+                session, ARENA, faults.make_clear("occlusion", "v01", source="test")
+            )
             veh.marker = 10.0 * rnd + 5.0
             veh.publish()
             first, _ = _wait_marker(sub, veh.marker, f"clear round {rnd}")
@@ -182,7 +184,7 @@ def test_pose_stamps_are_the_times_their_truths_were_valid(mocap) -> None:
     a, session = mocap
     sub = _frames(session)
     poses = session.declare_subscriber(
-        live.pose_key(ARENA, "v01"), zenoh.handlers.FifoChannel(100_000)
+        keys.mocap(ARENA, "v01"), zenoh.handlers.FifoChannel(100_000)
     )
     pub = _truth_publisher(session)
     offset = -1000.0  # the fake vehicle's clock: ours minus 1000 s
@@ -297,7 +299,7 @@ def test_mocap_measures_with_the_model_noise(tmp_path, model, sigma) -> None:
     try:
         a.start_router()
         a.start("mocap", "mocap", *model)
-        session = live.open_session(connect=[a.endpoint])
+        session = zs.open_session(connect=[a.endpoint])
         sub = _frames(session)
         with FakeVehicle(session, period=0.005):
             xs = []

@@ -126,7 +126,7 @@ def test_command_round_trip(open_session, mode: str) -> None:
     # the QoS set by command_publisher travels with the sample
     assert sample.priority == zenoh.Priority.REAL_TIME
     assert sample.congestion_control == zenoh.CongestionControl.DROP
-    assert sample.express is True
+    assert sample.express is False  # queued, not written inline by the caller
     assert str(sample.encoding) == "application/msgpack"
 
 
@@ -415,7 +415,7 @@ def test_run_router_stops_and_then_clients_cannot_connect(router) -> None:
     s.close()
     router.stop()
     with pytest.raises(zenoh.ZError):
-        zs.open_session("client", connect=[router.endpoint])
+        zs.open_session("client", connect=[router.endpoint], timeout_ms=300)
 
 
 def test_client_reconnects_after_router_restart(router) -> None:

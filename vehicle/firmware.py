@@ -14,8 +14,8 @@ import math
 
 import numpy as np
 
-from channels import messages as msg
 from vehicle import hummingbird as hb
+from vehicle import limits
 from vehicle.calibration import accumulate
 from vehicle.emergency import collective_thrust, lateral_rate_commands, yaw_rate_command
 from vehicle.estimator import RING, RING_COLS, apply_update, propagate
@@ -112,11 +112,11 @@ FIRMWARE_STATE = RecordSpec(
     ],
 )
 
-_MAX_C = msg.MAX_THRUST
-_MAX_RATE = msg.MAX_RATE
-_MAX_SPEED = msg.MAX_SPEED
-_MAX_POS = msg.MAX_POSITION
-_MAX_ANGLE = msg.MAX_ANGLE
+_MAX_C = limits.MAX_THRUST
+_MAX_RATE = limits.MAX_RATE
+_MAX_SPEED = limits.MAX_SPEED
+_MAX_POS = limits.MAX_POSITION
+_MAX_ANGLE = limits.MAX_ANGLE
 
 
 def new(m: int = 1, flying: bool = False, **params) -> tuple[np.ndarray, np.ndarray]:

@@ -23,8 +23,12 @@ import tempfile
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 _PACKAGES = ("vehicle", "arena", "mocap", "channels")
 # modules whose constants the kernels freeze at compile time without defining a kernel themselves
-_CONSTANTS = ("vehicle/hummingbird.py", "vehicle/phases.py", "vehicle/records.py")
-_CONSTANTS += ("channels/messages.py",)
+_CONSTANTS = (
+    "vehicle/hummingbird.py",
+    "vehicle/phases.py",
+    "vehicle/records.py",
+    "vehicle/limits.py",
+)
 
 
 def source_digest(root: pathlib.Path = _ROOT) -> str:

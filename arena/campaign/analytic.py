@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import math
 
-from arena.campaign.spec import Vehicle
 from vehicle import hummingbird as hb
+from vehicle.config import Vehicle
 
 
 def velocity(t: float, v0: float, zeta: float, omega_n: float, a0: float = 0.0) -> float:

@@ -21,7 +21,7 @@ from pathlib import Path
 import msgspec
 
 from arena.atomic import atomic_write
-from arena.cli import UsageError
+from channels.args import UsageError
 
 OUTPUTS = ("trials.csv", "summary.json", "comparison.md", "fig5.png")
 

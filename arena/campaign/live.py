@@ -222,11 +222,11 @@ def trial_vehicle(c: Campaign, t: Trial) -> Vehicle:
 
 def vehicle_errors(c: Campaign, slots: list) -> list[dict]:
     """Per vehicle of a batch: its trial's model and drawn errors, as JSON for vehicle_main."""
-    from arena import errormodel
+    from vehicle.config import to_builtins
 
     return [
         {
-            "model": errormodel.to_builtins(trial_vehicle(c, s.trial)),
+            "model": to_builtins(trial_vehicle(c, s.trial)),
             "gyro_bias": list(s.trial.gyro_bias),
             "gamma": list(s.trial.gamma),
         }
@@ -241,28 +241,31 @@ def vehicle_main() -> None:
     trial seed)."""
     import msgspec
 
-    from vehicle import process
+    from arena import vehicle_process
+    from vehicle.errormodel import ErrorDraw
 
     a = json.loads(sys.argv[1])
-    errors = [
-        (msgspec.convert(e["model"], Vehicle), np.array(e["gyro_bias"]), np.array(e["gamma"]))
+    draws = [
+        ErrorDraw(
+            msgspec.convert(e["model"], Vehicle), np.array(e["gyro_bias"]), np.array(e["gamma"])
+        )
         for e in a["errors"]
     ]
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
     sys.exit(
-        process.run(
+        vehicle_process.run(
             a["ids"],
             a["connect"],
             a["arena"],
             firmware_params=a["firmware_params"],
-            errors=errors,
+            draws=draws,
         )
     )
 
 
 def firmware_params(c: Campaign) -> dict[str, float]:
     """The campaign's [firmware] as FIRMWARE_PARAMS overrides (as arena.campaign.runner.build)."""
-    from arena.errormodel import firmware_fields
+    from vehicle.config import firmware_fields
 
     return {
         **firmware_fields(c.firmware),
@@ -275,7 +278,7 @@ def firmware_params(c: Campaign) -> dict[str, float]:
 
 def check_campaign(c: Campaign) -> list[str]:
     """Refuse what cannot be flown live (UsageError); return warnings for what is approximated."""
-    from arena.cli import UsageError
+    from channels.args import UsageError
 
     for i, case in enumerate(c.case):
         f = case.fault
@@ -398,8 +401,8 @@ class Fleet:
     def __init__(self, c: Campaign, session, arena: str, mocap_timeout: float = MOCAP_TIMEOUT):
         import zenoh
 
-        from arena.faults import FaultBoard
         from channels import keys
+        from channels.fault_board import FaultBoard
 
         self.c = c
         self.session = session
@@ -427,7 +430,7 @@ class Fleet:
 
     # ----------------------------------------------------------------- links
     def _apply_links(self, s: Slot) -> None:
-        from channels.transport import reset_link, set_link
+        from channels.link import reset_link, set_link
 
         lk = self.c.link
         tab = self.board.table
@@ -447,27 +450,25 @@ class Fleet:
 
     # ----------------------------------------------------------------- faults
     def _inject(self, b: Batch, s: Slot, now: float) -> None:
-        from arena import faults
+        from channels import fault_board
 
         f = self.c.case[s.trial.case_index].fault
-        kind = {
-            "mocap_outage": "occlude",
-            "occlusion": "occlude",
-            "command_loss": "cmd-cut",
-            "data_loss": "data-cut",
-        }[f.kind]
+        # a mocap outage of one trial's vehicle is an occlusion: the same effect on that vehicle
+        kind = "occlusion" if f.kind == "mocap_outage" else f.kind
         if b.global_outage:
-            ev = faults.inject(
-                self.session, self.arena, "mocap-outage", "", f.duration, source="campaign"
+            ev = fault_board.inject(
+                self.session, self.arena, "mocap_outage", "", f.duration, source="campaign"
             )
             self.board.table.apply(ev)
             for o in b.slots:
                 o.t_inject, o.fault_id = now, ev.id
             return
-        ev = faults.inject(self.session, self.arena, kind, s.vid, f.duration, source="campaign")
+        ev = fault_board.inject(
+            self.session, self.arena, kind, s.vid, f.duration, source="campaign"
+        )
         self.board.table.apply(ev)  # our own publishers go down now, not on the echo
         s.t_inject, s.fault_id = now, ev.id
-        if kind in ("cmd-cut", "data-cut"):
+        if kind in ("command_loss", "data_loss"):
             self._apply_links(s)
 
     def _due(self, s: Slot, tau: float) -> bool:
@@ -502,11 +503,11 @@ class Fleet:
 
     def _fly(self, b: Batch, procs: Processes, vehicle_child, progress) -> None:
         from arena import ground, missions
-        from arena.errormodel import set_feedforward
+        from arena.offboard import set_feedforward
         from channels import keys
         from channels import messages as msg
-        from channels import transport as live
-        from channels.transport import LinkedPublisher
+        from channels import session as zs
+        from channels.link import LinkedPublisher
         from vehicle.phases import PHASES
 
         c = self.c
@@ -521,10 +522,10 @@ class Fleet:
         for s in b.slots:
             s.track = g.add(s.vid, 1.0)
             s.cmd_pub = LinkedPublisher(
-                live.command_publisher(self.session, live.cmd_key(self.arena, s.vid))
+                zs.command_publisher(self.session, keys.cmd(self.arena, s.vid))
             )
             s.upd_pub = LinkedPublisher(
-                live.data_publisher(self.session, live.update_key(self.arena, s.vid))
+                zs.data_publisher(self.session, keys.update(self.arena, s.vid))
             )
             self._apply_links(s)
             by_id[s.vid] = s
@@ -762,10 +763,10 @@ class Fleet:
                 except Exception:
                     pass
         # clear what is left of this batch's faults, so the next batch starts clean
-        from arena import faults
+        from channels import fault_board, faults
 
         for fid in {s.fault_id for s in b.slots if s.fault_id}:
-            faults.clear(self.session, self.arena, fault_id=fid, source="campaign")
+            fault_board.clear(self.session, self.arena, fault_id=fid, source="campaign")
             self.board.table.apply(faults.make_clear(fault_id=fid, source="campaign"))
 
 
@@ -933,7 +934,7 @@ def run(
     A trial the host disturbed (:func:`disturbance`) is flown again, up to ``RETRIES`` times;
     summary.json's ``live`` block lists the retries and any trial still disturbed."""
     from arena.launcher import ARENA, wait_port
-    from channels import transport as live
+    from channels import session as zs
 
     notes = check_campaign(c)
     for n in notes:
@@ -975,10 +976,10 @@ def run(
             if not wait_port("127.0.0.1", port, 15.0):
                 raise LiveError("the router did not open its port\n" + procs.log("router"))
         try:
-            session = live.open_session(connect=endpoints, timeout_ms=5000)
+            session = zs.open_session(connect=endpoints, timeout_ms=5000)
         except Exception as exc:  # zenoh.ZError: nobody answers there
             if connect:
-                from arena.cli import UsageError
+                from channels.args import UsageError
 
                 raise UsageError(
                     f"--connect {','.join(endpoints)}: no router answers "

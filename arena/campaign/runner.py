@@ -23,15 +23,11 @@ import numpy as np
 
 from arena import sim
 from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Case
-from arena.errormodel import (
-    GAMMA_CLIP,  # noqa: F401 (re-exported; it lives with the draws)
-    draw_errors,
-    firmware_fields,
-    set_feedforward,
-    set_mocap,
-    set_plant,
-)
 from arena.missions import LINE
+from arena.offboard import set_feedforward
+from mocap.model import set_noise
+from vehicle.config import firmware_fields
+from vehicle.errormodel import draw_errors, set_plant
 
 REC_EVERY = 8  # steps between recorded rows: 800 Hz / 8 = 100 Hz
 CHUNK = 0.25  # s of simulated time per kernel call (one progress-bar tick)
@@ -138,7 +134,7 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
         v = vehicles[t.variant]
         case = c.case[t.case_index]
         set_plant(b.pp[i], v, t.gyro_bias, t.gamma)  # the live vehicle process fills it alike
-        set_mocap(b.mp[i], v)
+        set_noise(b.mp[i], v)
         op = b.op[i]
         set_feedforward(op, v)
         op["update_period"] = 1.0 / lk.update_rate_hz

@@ -29,82 +29,21 @@ from typing import Annotated, Literal
 
 import msgspec
 
-from arena.cli import UsageError
-from vehicle import hummingbird as hb
-from vehicle.estimator import RING
+from channels.args import UsageError
+from channels.faults import SIM_KINDS
+from vehicle.config import IDEAL_VEHICLE, Firmware, Range, Vehicle
+
+__all__ = ["IDEAL_VEHICLE", "Campaign", "Case", "Fault", "Firmware", "Link", "Vehicle", "decode"]
 
 
-def Range(lo: float, hi: float, *, lo_open: bool = False) -> object:  # used as a type
-    """A float in [lo, hi] (or (lo, hi] with lo_open); NaN and infinities fail the check."""
-    kw = {"gt": lo} if lo_open else {"ge": lo}
-    return Annotated[float, msgspec.Meta(le=hi, **kw)]
-
-
-NonNeg = Annotated[float, msgspec.Meta(ge=0.0, le=1e3)]
 Probability = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
 Delay = Annotated[float, msgspec.Meta(ge=0.0, le=1.0)]
-Offset = Annotated[float, msgspec.Meta(ge=-0.2, le=0.2)]
 Trials = Annotated[int, msgspec.Meta(ge=1, le=100_000)]
 Name = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[^\x00-\x1f\x7f]+$")]
 
 ARENA_HALF = 5.0  # m, half-width of the arena (vehicle.plant PLANT_PARAMS.arena_half)
 ARENA_HEIGHT = 10.0  # m
-
-
-class Vehicle(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    """The error model of the simulated vehicle (vehicle.plant, mocap.model): what the paper's
-    controller does not know. All zero = the paper's ideal vehicle."""
-
-    # residual calibration errors, drawn per trial (numpy Generator seeded by the trial seed)
-    gyro_bias_sigma: Range(0.0, 0.5) = 0.0  # rad/s, std per axis of the uncalibrated gyro bias
-    thrust_factor_sigma: Range(0.0, 0.2) = 0.0  # std of gamma_i - 1 per rotor (clipped to +-50 %)
-    # the vehicle's own, persistent part of gamma_i - 1 (rotors 1..4): the same in every trial, as
-    # when one vehicle is flown N times (the paper's ten runs); each trial's draw scatters around it
-    thrust_factor_offset: tuple[Offset, Offset, Offset, Offset] = (0.0, 0.0, 0.0, 0.0)
-    # aerodynamics and actuators
-    rotor_drag: Range(0.0, 10.0) = 0.0  # 1/s, linear in body-frame airspeed, rotor plane
-    rotor_drag_z: Range(0.0, 10.0) = 0.0  # 1/s, linear along body z
-    hub_height: Range(-0.5, 0.5) = 0.0  # m, rotor plane above the centre of mass
-    frame_drag_xy: Range(0.0, 10.0) = 0.0  # 1/m, quadratic
-    frame_drag_z: Range(0.0, 10.0) = 0.0  # 1/m, quadratic
-    inflow_gain: Range(0.0, 1.0) = 0.0  # s/m, thrust change per axial airspeed
-    motor_tau: Range(0.0, 0.5) = 0.0  # s, first-order motor lag
-    # sensors
-    gyro_noise: Range(0.0, 0.1) = 0.0  # rad/s/sqrt(Hz), white-noise density
-    mocap_pos_noise: Range(0.0, 0.1) = 0.0  # m, 1 sigma
-    mocap_att_noise_deg: Range(0.0, 10.0) = 0.0  # deg, 1 sigma per axis
-    # the ground station's drag feed-forward: true = the vehicle's own rotor_drag and
-    # frame_drag_xy (an identified vehicle), false = none, [lin 1/s, quad 1/m] = these values
-    offboard_drag: bool | tuple[NonNeg, NonNeg] = True
-
-    def feedforward(self) -> tuple[float, float]:
-        """(drag_lin, drag_quad) for the offboard controller."""
-        if self.offboard_drag is True:
-            return self.rotor_drag, self.frame_drag_xy
-        if self.offboard_drag is False:
-            return 0.0, 0.0
-        return float(self.offboard_drag[0]), float(self.offboard_drag[1])
-
-
-IDEAL_VEHICLE = Vehicle()
-"""The paper's vehicle model: no drag, no bias, no noise, no inflow, thrust factors exact."""
-
-
-class Firmware(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
-    """Onboard parameters (vehicle.firmware FIRMWARE_PARAMS); defaults are the paper's."""
-
-    zeta: Range(0.0, 10.0, lo_open=True) = hb.ZETA  # damping ratio, eq (24)
-    omega_n: Range(0.0, 50.0, lo_open=True) = hb.OMEGA_N  # rad/s, eq (24)
-    k_q: Range(0.0, 1000.0, lo_open=True) = hb.K_Q  # 1/s, rate-loop gain, eq (26)
-    update_delay_steps: Annotated[int, msgspec.Meta(ge=0, le=RING)] = hb.UPDATE_DELAY_STEPS  # N
-    lambda_: Range(0.0, 1.0) = 0.9  # rate-estimator filter parameter, eq (18)
-    cmd_timeout: Range(0.0, 10.0, lo_open=True) = 0.05  # s
-    hover_time: Range(0.0, 60.0) = hb.EMERGENCY_HOVER_TIME  # s
-    crash_accel: Range(0.0, hb.G, lo_open=True) = hb.CRASH_LANDING_ACCEL  # m/s^2
-    angle_limit_deg: Range(0.0, 90.0, lo_open=True) = 60.0  # |theta| bound on (24), hb.ANGLE_LIMIT
-    gate_max_update_age: Range(0.0, 3600.0, lo_open=True) = hb.GATE_MAX_UPDATE_AGE  # s
-    gate_max_angle_deg: Range(0.0, 180.0, lo_open=True) = 60.0  # hb.GATE_MAX_ANGLE, Sec. IV-C
-    gate_max_speed: Range(0.0, 100.0, lo_open=True) = hb.GATE_MAX_SPEED  # m/s
+FaultKind = Literal[SIM_KINDS]  # channels.faults: the one fault vocabulary
 
 
 class Link(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -133,7 +72,7 @@ class Fault(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     simulated time from the start of the run. ``duration`` absent: the fault never clears.
     """
 
-    kind: Literal["mocap_outage", "occlusion", "command_loss", "data_loss"]
+    kind: FaultKind
     trigger: Literal["x_crosses", "time"] = "x_crosses"
     at: Range(-1e3, 1e3) = 0.0
     duration: Range(0.0, 3600.0, lo_open=True) | None = None  # s; absent: never clears

@@ -1,5 +1,5 @@
-"""One fault-injection API for the live fleet, used by the CLI (`arena inject`), campaigns and the
-dashboard alike.
+"""One fault-injection API and one fault vocabulary for the whole arena: the CLI (`arena inject`),
+campaigns, the dashboard and the lockstep simulator.
 
 A fault is a typed, versioned event published on ``arena/<arena>/fault/<kind>/<target>``; it holds
 for ``duration`` seconds (from its wall-clock time ``t``) or until an explicit clear. Every service
@@ -9,20 +9,22 @@ a late or repeated event is harmless):
 =============  ===========  =====================================================================
 kind           target       effect (who applies it)
 =============  ===========  =====================================================================
-mocap-outage   (all)        no frame for any vehicle (mocap service: MOCAP_STATE.outage)
-mocap-crash    (all)        the mocap service publishes nothing at all
-occlude        vehicle id   no frame for that vehicle (mocap service: MOCAP_STATE.visible)
-cmd-cut        vehicle id   command link down (offboard's command publisher, LINK.down)
-data-cut       vehicle id   data link down both ways: updates (offboard) and telemetry (vehicle)
+mocap_outage   (all)        no frame for any vehicle (mocap service: MOCAP_STATE.outage)
+mocap_crash    (all)        the mocap service publishes nothing at all
+occlusion      vehicle id   no frame for that vehicle (mocap service: MOCAP_STATE.visible)
+command_loss   vehicle id   command link down (the ground station's command publisher, LINK.down)
+data_loss      vehicle id   data link down both ways: updates (ground) and telemetry (vehicle)
 latency        vehicle id   LINK.delay / jitter on its cmd (or data, or both) link
 loss           vehicle id   LINK.loss on its cmd (or data, or both) link
 kill           vehicle id   power cut (vehicle process): it falls, no telemetry, no token;
                             cleared or expired, it powers on again on the floor below
 =============  ===========  =====================================================================
 
-Services that host a :class:`FaultBoard` with ``serve=True`` answer the queryable
-``arena/<arena>/faults`` with the active list, so a late joiner (a dashboard opened later, a
-restarted offboard) starts from the current faults.
+The names are the same in campaign files, the simulator, the wire and the dashboard; the command
+line spells them with dashes (``mocap-outage``, ``command-loss``): :func:`cli_name` and
+:func:`from_cli` are the one mapping. The simulator models the first five (:data:`SIM_KINDS`).
+
+How the events travel over Zenoh is :mod:`channels.fault_board`.
 """
 
 from __future__ import annotations
@@ -38,24 +40,38 @@ import msgspec
 from channels import keys
 from channels.messages import Id
 
-FAULT_SCHEMA = 1
+FAULT_SCHEMA = 2
 
 KINDS = (
-    "mocap-outage",
-    "mocap-crash",
-    "occlude",
-    "cmd-cut",
-    "data-cut",
+    "mocap_outage",
+    "mocap_crash",
+    "occlusion",
+    "command_loss",
+    "data_loss",
     "latency",
     "loss",
     "kill",
 )
-GLOBAL_KINDS = frozenset({"mocap-outage", "mocap-crash"})
+GLOBAL_KINDS = frozenset({"mocap_outage", "mocap_crash"})
+SIM_KINDS = ("mocap_outage", "occlusion", "command_loss", "data_loss")
+"""The kinds a campaign file can give and the simulator models."""
+MOCAP_KINDS = frozenset({"mocap_outage", "occlusion"})
+"""Kinds that stop the frames of a vehicle (and with them its state updates)."""
+
+
+def cli_name(kind: str) -> str:
+    """How the command line spells a kind: ``command_loss`` -> ``command-loss``."""
+    return kind.replace("_", "-")
+
+
+def from_cli(name: str) -> str:
+    """A kind from its command-line spelling: ``command-loss`` -> ``command_loss``."""
+    return name.replace("-", "_")
+
+
 SOURCES = ("cli", "dashboard", "campaign", "test")
 
-Kind = Literal[
-    "mocap-outage", "mocap-crash", "occlude", "cmd-cut", "data-cut", "latency", "loss", "kill"
-]
+Kind = Literal[KINDS]
 Target = Annotated[str, msgspec.Meta(max_length=64, pattern=r"^[A-Za-z0-9_\-]*$")]
 Duration = Annotated[float, msgspec.Meta(gt=0.0)]
 Delay = Annotated[float, msgspec.Meta(ge=0.0, le=10.0)]
@@ -228,7 +244,7 @@ class FaultTable:
 
     def link_state(self, target: str, channel: str) -> dict:
         """What the faults say about one link ("cmd" or "data") of one vehicle."""
-        down = self.any("cmd-cut" if channel == "cmd" else "data-cut", target)
+        down = self.any("command_loss" if channel == "cmd" else "data_loss", target)
         delay = jitter = loss = 0.0
         for f in self.active("latency", target):
             if f.link in (channel, "both"):
@@ -251,125 +267,3 @@ def events_key(arena: str) -> str:
 
 def list_key(arena: str) -> str:
     return keys.faults(arena)
-
-
-class FaultBoard:
-    """A service's view of the faults: subscribes to events, polls from its own loop.
-
-    ``serve=True`` also answers the listing queryable (drained in :meth:`poll`, never in a Zenoh
-    callback). On start it asks any other board for the current list (late joiner).
-    """
-
-    def __init__(self, session, arena: str, serve: bool = False, fetch: bool = True):
-        import zenoh
-
-        self.session = session
-        self.arena = arena
-        self.table = FaultTable()
-        self.rejected = 0
-        self._sub = session.declare_subscriber(events_key(arena), zenoh.handlers.FifoChannel(256))
-        self._q = (
-            session.declare_queryable(list_key(arena), zenoh.handlers.FifoChannel(64))
-            if serve
-            else None
-        )
-        if fetch:
-            for f in fetch_faults(session, arena, timeout=0.5):
-                self.table.apply(f)
-
-    def poll(self) -> bool:
-        """Drain events and queries; True if the active set changed."""
-        v0 = self.table.version
-        while True:
-            s = self._sub.try_recv()
-            if s is None:
-                break
-            try:
-                self.table.apply(decode_event(s.payload.to_bytes()))
-            except BadFault:
-                self.rejected += 1
-        self.table.expire()
-        if self._q is not None:
-            while True:
-                q = self._q.try_recv()
-                if q is None:
-                    break
-                body = encode(FaultList(faults=self.table.active(), t=time.time()))
-                try:
-                    q.reply(list_key(self.arena), body)
-                except Exception:  # the asker has gone: nothing to do
-                    pass
-                finally:
-                    q.drop()
-        return self.table.version != v0
-
-    def close(self) -> None:
-        for h in (self._sub, self._q):
-            if h is not None:
-                try:
-                    h.undeclare()
-                except Exception:
-                    pass
-
-
-def fetch_faults(session, arena: str, timeout: float = 1.0) -> list[Fault]:
-    """The union of the active lists of every board that answers (late-joiner view)."""
-    out: dict[str, Fault] = {}
-    now = time.time()
-    try:
-        replies = session.get(list_key(arena), timeout=timeout)
-        for rep in replies:
-            if rep.ok is None:
-                continue
-            try:
-                lst = decode_list(rep.ok.payload.to_bytes())
-            except BadFault:
-                continue
-            for f in lst.faults:
-                if now < f.t + f.duration:
-                    out[f.id] = f
-    except Exception:
-        return list(out.values())
-    return list(out.values())
-
-
-def publish(session, arena: str, ev: Event, wait: float = 0.0) -> bool:
-    """Put one fault event (reliable, blocking on congestion: a fault must not be lost).
-
-    ``wait`` > 0 (a freshly opened session, as in the CLI) first waits up to that long for a
-    subscriber to match, so the event is not put before the routes exist; False if none did.
-    """
-    import zenoh
-
-    from channels import session as zs
-
-    pub = session.declare_publisher(
-        event_key(arena, ev),
-        encoding=zs.MSGPACK,
-        congestion_control=zenoh.CongestionControl.BLOCK,
-        priority=zenoh.Priority.INTERACTIVE_HIGH,
-        reliability=zenoh.Reliability.RELIABLE,
-    )
-    try:
-        matched = zs.wait_matching(pub, wait) if wait > 0 else True
-        pub.put(encode(ev))
-    finally:
-        pub.undeclare()
-    return matched
-
-
-def inject(
-    session, arena: str, kind: str, target: str = "", duration: float | None = None, **kw
-) -> Fault:
-    """Build, validate and publish a fault; returns it (its ``id`` clears it)."""
-    f = make_fault(kind, target, duration, **kw)
-    publish(session, arena, f)
-    return f
-
-
-def clear(
-    session, arena: str, kind: str = "", target: str = "", fault_id: str = "", source: str = "cli"
-) -> Clear:
-    c = make_clear(kind, target, fault_id, source)
-    publish(session, arena, c)
-    return c

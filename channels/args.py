@@ -1,0 +1,57 @@
+"""The command-line values every arena tool shares: Zenoh endpoints, arena names and ids.
+
+A bad value is a :class:`UsageError`: the `arena` command prints it as one line naming what is
+wrong and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import re
+
+DEFAULT_ROUTER_PORT = 7447
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
+"""The router every tool connects to unless told otherwise: loopback, Zenoh's port."""
+_ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|ws|unixsock-stream)/\S+$")
+_ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+
+
+class UsageError(Exception):
+    """A bad argument or input file: reported as one line, exit status 2."""
+
+
+def endpoints(value: str | list[str] | None, what: str = "connect") -> list[str]:
+    """Zenoh endpoints from one or more (comma-separated) ``--<what>`` values."""
+    if not value:
+        return []
+    out = []
+    for v in value if isinstance(value, list) else [value]:
+        for e in v.split(","):
+            e = e.strip()
+            if not _ENDPOINT.match(e):
+                raise UsageError(
+                    f"--{what}: {e!r} is not a Zenoh endpoint (e.g. {DEFAULT_ENDPOINT})"
+                )
+            out.append(e)
+    return out
+
+
+def arena_name(a: str) -> str:
+    """An ``--arena`` name: the key prefix of one arena."""
+    if not _ID.match(a):
+        raise UsageError(f"--arena: {a!r} must be 1-64 letters, digits, '_' or '-'")
+    return a
+
+
+def vehicle_id(vid: str, what: str = "--id") -> str:
+    """A vehicle id (a key chunk)."""
+    if not _ID.match(vid):
+        raise UsageError(f"{what}: {vid!r} must be 1-64 letters, digits, '_' or '-'")
+    return vid
+
+
+def in_range(name: str, value: float, lo: float, hi: float, unit: str = "") -> float:
+    """``value`` if lo <= value <= hi, else a UsageError naming ``--name`` and the range."""
+    if not lo <= value <= hi:
+        u = f" {unit}" if unit else ""
+        raise UsageError(f"--{name} must be in {lo:g}..{hi:g}{u}, got {value:g}")
+    return value
