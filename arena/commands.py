@@ -7,6 +7,7 @@ scouting off, loopback by default.
 
 from __future__ import annotations
 
+import argparse
 import math
 import sys
 import time
@@ -188,7 +189,7 @@ def cmd_mocap(args) -> int:
 
 @_reports_router
 def cmd_offboard(args) -> int:
-    from arena import ground
+    from arena import ground, ground_process
 
     if not 0.2 <= args.height <= 5.0:
         raise _usage(f"--height must be in 0.2..5 m, got {args.height}")
@@ -210,7 +211,7 @@ def cmd_offboard(args) -> int:
         length=args.length,
         retakeoff=not args.no_retakeoff,
     )
-    return ground.run(
+    return ground_process.run(
         _endpoints(args.connect, "connect"), _arena_name(args.arena), spec, duration=args.duration
     )
 
@@ -321,6 +322,15 @@ def _fmt_age(a: float) -> str:
     return "-" if not math.isfinite(a) else f"{a * 1000:.0f} ms" if a < 10 else f"{a:.0f} s"
 
 
+SILENT_REASONS = frozenset({"none", "cause_cleared"})
+"""Reasons of a last transition that say nothing about the vehicle now (the table shows "-")."""
+
+
+def shown_reason(reason: str) -> str:
+    """The reason column of `arena status`: why the vehicle is where it is, or "-"."""
+    return "-" if reason in SILENT_REASONS else reason
+
+
 def format_status(rows: list[dict]) -> str:
     head = f"{'id':<10} {'phase':<16} {'reason':<16} {'cmd age':>9} {'upd age':>9}  position"
     lines = [head]
@@ -330,7 +340,7 @@ def format_status(rows: list[dict]) -> str:
             lines.append(f"{r['id']:<10} {'(no telemetry)':<16}")
             continue
         lines.append(
-            f"{r['id']:<10} {t.phase:<16} {t.reason:<16} {_fmt_age(t.cmd_age):>9} "
+            f"{r['id']:<10} {t.phase:<16} {shown_reason(t.reason):<16} {_fmt_age(t.cmd_age):>9} "
             f"{_fmt_age(t.update_age):>9}  ({t.x:+.2f}, {t.y:+.2f}, {t.z:+.2f})"
         )
     return "\n".join(lines)
@@ -380,14 +390,20 @@ def cmd_up(args) -> int:
 
     if not 0 <= args.vehicles <= 200:
         raise _usage(f"--vehicles must be in 0..200, got {args.vehicles}")
-    if not 1 <= args.port <= 65535:
-        raise _usage(f"--port must be in 1..65535, got {args.port}")
+    if not 1 <= args.router_port <= 65535:
+        raise _usage(f"--router-port must be in 1..65535, got {args.router_port}")
+    if not 1 <= args.dashboard_port <= 65535:
+        raise _usage(f"--dashboard-port must be in 1..65535, got {args.dashboard_port}")
+    if not 0.0 <= args.speed <= 5.0:
+        raise _usage(f"--speed must be in 0..5 m/s, got {args.speed}")
+    if args.per_process < 0:
+        raise _usage(f"--per-process must be >= 0, got {args.per_process}")
     _model(args.model)  # refuse a bad model before anything starts
     return launcher.up(
         model=args.model or [],
         seed=_seed(args.seed),
         vehicles=args.vehicles,
-        port=args.port,
+        router_port=args.router_port,
         arena=_arena_name(args.arena),
         mission=args.mission,
         speed=args.speed,
@@ -396,6 +412,14 @@ def cmd_up(args) -> int:
         duration=args.duration,
         dashboard_port=args.dashboard_port,
     )
+
+
+def cmd_compile(args) -> int:
+    from arena import launcher
+
+    dt = launcher.compile_kernels()
+    print(f"arena compile: done in {dt:.1f} s", file=sys.stderr)
+    return 0
 
 
 # ------------------------------------------------------------------------------------ register
@@ -504,20 +528,51 @@ def register(sub) -> None:
     _common(p)
     p.set_defaults(func=cmd_status)
 
-    p = sub.add_parser("up", help="start router, mocap, offboard and N vehicles; supervise")
-    p.add_argument("--vehicles", type=int, default=6)
-    p.add_argument("--port", type=int, default=7447)
-    p.add_argument("--mission", choices=("hover", "circle", "line"), default="circle")
-    p.add_argument("--speed", type=float, default=1.0)
+    p = sub.add_parser(
+        "up",
+        help="the whole arena: router, mocap, ground station, N vehicles, dashboard; supervised",
+        description="Start an embedded Zenoh router on loopback, the mocap service, the ground "
+        "station, N vehicles and the browser dashboard, as separate processes; report when every "
+        "vehicle flies; Ctrl-C stops them all.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--vehicles", type=int, default=6, metavar="N", help="vehicles to fly, 0..200")
+    p.add_argument(
+        "--router-port",
+        type=int,
+        default=7447,
+        metavar="PORT",
+        help="loopback port of the embedded Zenoh router (every process connects to it)",
+    )
+    p.add_argument(
+        "--mission",
+        choices=("hover", "circle", "line"),
+        default="circle",
+        help="what every vehicle flies about its pad",
+    )
+    p.add_argument("--speed", type=float, default=1.0, help="m/s along circles and lines")
     p.add_argument(
         "--per-process",
         type=int,
         default=0,
-        help="vehicles hosted per process (0: auto, one each up to 8, then 4 processes)",
+        metavar="K",
+        help="vehicles hosted per process (0: one each up to 8, then spread over 4 processes)",
     )
-    p.add_argument("--no-dashboard", action="store_true")
-    p.add_argument("--dashboard-port", type=int, default=8080, help="dashboard HTTP port")
-    p.add_argument("--duration", type=float, default=0.0, help="stop after S s (0: until Ctrl-C)")
-    p.add_argument("--arena", default="fma")
+    p.add_argument("--no-dashboard", action="store_true", help="do not start the dashboard")
+    p.add_argument(
+        "--dashboard-port", type=int, default=8080, metavar="PORT", help="dashboard HTTP port"
+    )
+    p.add_argument(
+        "--duration", type=float, default=0.0, metavar="S", help="stop after S s (0: Ctrl-C)"
+    )
+    p.add_argument("--arena", default="fma", help="arena name, the key prefix")
     _model_option(p, seed=True)
     p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser(
+        "compile",
+        help="compile the model kernels once (a fresh clone, an image build)",
+        description="Compile the numba kernels of the live processes into their cache, or load "
+        "them if the cache is current; `arena up` does this itself before it starts anything.",
+    )
+    p.set_defaults(func=cmd_compile)

@@ -1,123 +1,86 @@
 """`arena up`: the whole live arena as separate OS processes, supervised.
 
-Router first (we wait until its port accepts connections), then the mocap service, the ground
-station, N vehicles (``--per-process K`` hosts K per process) and the dashboard. Every child runs
-in its own process group and is asked (Linux ``PR_SET_PDEATHSIG``) to receive SIGTERM if the
-launcher itself dies, so no orphan survives. A child that exits while the arena is up is reported
-on stderr with its exit status; Ctrl-C or SIGTERM stops every child (SIGTERM to its group,
-SIGKILL after a grace period).
+The model kernels are compiled (or loaded from their cache) once, here, before any child starts,
+so the children only load them. Then the router (we wait until its port accepts connections),
+the mocap service, the ground station, N vehicles (``--per-process K`` hosts K per process) and
+the dashboard, each its own process group (arena.processes). The launcher reports the dashboard's
+address and when every vehicle is in offboard flight; a child that exits while the arena is up is
+reported with its exit status; Ctrl-C or SIGTERM stops every child.
 """
 
 from __future__ import annotations
 
-import ctypes
-import os
-import signal
-import socket
-import subprocess
+import math
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
 
+from arena.processes import ARENA, Child, Children, arena_argv, port_taken, wait_port
 from channels.runtime import SignalStop
 
-GRACE = 5.0  # s between SIGTERM and SIGKILL on shutdown
-
-
-def _pdeathsig() -> None:  # runs in the child between fork and exec
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    proc: subprocess.Popen | None = None
-    reported: bool = False
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid if self.proc else -1
-
-
-ARENA = [sys.executable, "-m", "arena"]
-"""How `arena up` starts its children: ``ps`` shows ``python -m arena vehicle --id v03 ...``."""
-
-
-def arena_argv(*args: str) -> list[str]:
-    return [*ARENA, *args]
-
-
-def spawn(child: Child, env: dict | None = None, stdout=None, stderr=None) -> Child:
-    child.proc = subprocess.Popen(
-        child.argv,
-        start_new_session=True,  # own session and process group
-        preexec_fn=_pdeathsig if sys.platform.startswith("linux") else None,
-        env=env,
-        stdout=stdout,
-        stderr=stderr,
-    )
-    return child
-
-
-def stop_group(proc: subprocess.Popen, grace: float = GRACE) -> int | None:
-    """SIGTERM the child's process group, SIGKILL it after ``grace`` s; its exit status."""
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
-        try:
-            proc.wait(grace)
-        except subprocess.TimeoutExpired:
-            pass
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)  # whatever is left in the group
-    except (ProcessLookupError, PermissionError):
-        pass
-    try:
-        return proc.wait(2.0)
-    except subprocess.TimeoutExpired:
-        return None
-
-
-def wait_port(host: str, port: int, timeout: float = 10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            with socket.create_connection((host, port), timeout=0.2):
-                return True
-        except OSError:
-            time.sleep(0.05)
-    return False
-
+__all__ = ["ARENA", "Child", "plan", "up", "wait_port", "compile_kernels"]
 
 ONE_EACH_UP_TO = 8
 MAX_VEHICLE_PROCESSES = 4
-"""Auto packing (bench/bench_fleet.py on this 2-core VM): each 800 Hz process costs ~3.5 % of a
-core just to wake 800 times a second (a bare Python sleep loop), ~7.5 % with one vehicle, so one
-process per vehicle keeps its schedule and p99 command latency < 5 ms up to 12 vehicles and
-saturates the machine at 24, while 2-3 processes step 64 vehicles at ~2/3 of the machine
-(p99 3.6 ms) and 7-8 processes at 50-64 vehicles sit at the 5 ms edge."""
+"""Auto packing: one process per vehicle up to 8 vehicles (a killed process takes one vehicle
+down), beyond that the vehicles spread evenly over 4 processes (docs/performance.md: each 800 Hz
+process costs a share of a core just to wake 800 times a second)."""
 
 
 def auto_per_process(
     vehicles: int, one_each_up_to: int = ONE_EACH_UP_TO, max_processes: int = MAX_VEHICLE_PROCESSES
 ) -> int:
-    """Vehicles per process for ``per_process <= 0``: one each up to ``one_each_up_to`` vehicles
-    (a killed process takes one vehicle down), beyond that spread evenly over ``max_processes``."""
+    """Vehicles per process for ``per_process <= 0``."""
     if vehicles <= one_each_up_to:
         return 1
     return -(-vehicles // max_processes)
 
 
+def compile_kernels(log=sys.stderr) -> float:
+    """Compile (or load from the cache) every kernel of the live processes, with a line per part;
+    the seconds it took. The cache (vehicle/jit.py) is keyed by the model sources, so this costs
+    time once per change of the model and the children then only load the kernels."""
+    from vehicle.jit import cache_dir
+
+    t0 = time.monotonic()
+    parts: list[tuple[str, Callable[[], None]]] = [
+        ("vehicle (firmware, plant)", _warm_vehicle),
+        ("ground station", _warm_ground),
+        ("motion capture", _warm_mocap),
+    ]
+    print(f"arena: model kernels in {cache_dir()}", file=log, flush=True)
+    for name, warm in parts:
+        t = time.monotonic()
+        warm()
+        dt = time.monotonic() - t
+        print(f"arena:   {name}: {'loaded' if dt < 1.0 else 'compiled'} in {dt:.1f} s", file=log)
+    return time.monotonic() - t0
+
+
+def _warm_vehicle() -> None:
+    from arena import vehicle_process
+
+    vehicle_process.warm_up()
+
+
+def _warm_ground() -> None:
+    from arena import ground
+    from channels.link import warm_up
+
+    ground.warm_up()
+    warm_up()
+
+
+def _warm_mocap() -> None:
+    from mocap import service
+
+    f = service.Subjects()
+    service.measure_all(f.ms, f.mp, f.pos, f.quat, f.have, f.out, f.seen)
+
+
 def plan(
     vehicles: int,
-    port: int,
+    router_port: int,
     arena: str = "fma",
     mission: str = "circle",
     speed: float = 1.0,
@@ -132,7 +95,7 @@ def plan(
     ``model`` (the ``--model`` items, FILE.toml or KEY=VALUE) goes to every child that uses the
     error model: the vehicles fly it (with ``--seed`` for their draws), the ground station feeds
     its drag forward, the mocap service measures with its noise."""
-    ep = f"tcp/127.0.0.1:{port}"
+    ep = f"tcp/127.0.0.1:{router_port}"
     common = ["--connect", ep, "--arena", arena]
     models = [a for item in model or [] for a in ("--model", item)]
     kids = [
@@ -165,9 +128,39 @@ def plan(
     return kids
 
 
+class FlightWatch:
+    """The launcher's own look at the fleet: how many vehicles report offboard flight."""
+
+    def __init__(self, endpoint: str, arena: str):
+        from channels import keys
+        from channels import session as zs
+
+        self.session = zs.open_session(connect=[endpoint], timeout_ms=5000)
+        self.sub = zs.latest_subscriber(self.session, keys.telemetry(arena, "*"), 4096)
+        self.phase: dict[str, str] = {}
+
+    def poll(self) -> int:
+        from channels import messages as msg
+
+        while (s := self.sub.try_recv()) is not None:
+            try:
+                tel = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+            except msg.RejectedMessage:
+                continue
+            self.phase[tel.id] = tel.phase
+        return sum(p == "offboard" for p in self.phase.values())
+
+    def close(self) -> None:
+        try:
+            self.sub.undeclare()
+            self.session.close()
+        except Exception:
+            pass
+
+
 def up(
     vehicles: int = 6,
-    port: int = 7447,
+    router_port: int = 7447,
     arena: str = "fma",
     mission: str = "circle",
     speed: float = 1.0,
@@ -179,53 +172,78 @@ def up(
     model: list[str] | None = None,
     seed: int = 0,
 ) -> int:
+    t_start = time.monotonic()
+    if port_taken("127.0.0.1", router_port):
+        print(
+            f"arena up: error: port {router_port} is taken (another arena?): "
+            "choose one with --router-port",
+            file=log,
+            flush=True,
+        )
+        return 2
     kids = plan(
-        vehicles, port, arena, mission, speed, per_process, dashboard, dashboard_port, model, seed
+        vehicles,
+        router_port,
+        arena,
+        mission,
+        speed,
+        per_process,
+        dashboard,
+        dashboard_port,
+        model,
+        seed,
     )
     stop = SignalStop()
     status = 0
-    started: list[Child] = []
+    children = Children()
+    watch = None
     try:
-        router = spawn(kids[0])
-        started.append(router)
-        if not wait_port("127.0.0.1", port, 15.0):
-            print(f"arena up: router did not open port {port}", file=log, flush=True)
+        compile_kernels(log)
+        router = children.start(kids[0])
+        if not wait_port("127.0.0.1", router_port, 15.0) or router.exited() is not None:
+            print(f"arena up: router did not open port {router_port}", file=log, flush=True)
             return 1
         for c in kids[1:]:
             if stop.flag:
                 break
-            started.append(spawn(c))
+            children.start(c)
         print(
-            f"arena up: {len(started)} processes on tcp/127.0.0.1:{port} "
+            f"arena up: {len(children.children)} processes on tcp/127.0.0.1:{router_port} "
             f"({vehicles} vehicles, mission {mission}); Ctrl-C stops all",
             file=log,
             flush=True,
         )
-        t_end = time.monotonic() + duration if duration > 0 else None
-        while not stop.flag:
+        if dashboard:
+            print(f"arena up: dashboard on http://127.0.0.1:{dashboard_port}", file=log, flush=True)
+        watch = FlightWatch(f"tcp/127.0.0.1:{router_port}", arena) if vehicles else None
+        flying = 0
+        t_end = time.monotonic() + duration if duration > 0 else math.inf
+        while not stop.flag and time.monotonic() < t_end:
             time.sleep(0.2)
-            for c in started:
-                rc = c.proc.poll()
+            if watch is not None and flying < vehicles:
+                n = watch.poll()
+                if n > flying and n == vehicles:
+                    print(
+                        f"arena up: all {vehicles} vehicles in offboard flight "
+                        f"{time.monotonic() - t_start:.1f} s after start",
+                        file=log,
+                        flush=True,
+                    )
+                flying = n
+            for c in children.children:
+                rc = c.exited()
                 if rc is not None and not c.reported:
                     c.reported = True
                     status = 1
                     how = f"killed by signal {-rc}" if rc < 0 else f"exited with status {rc}"
                     print(f"arena up: {c.name} (pid {c.pid}) {how}", file=log, flush=True)
-            if all(c.reported for c in started):
+            if all(c.reported for c in children.children):
                 print("arena up: every process has exited", file=log, flush=True)
                 break
-            if t_end is not None and time.monotonic() >= t_end:
-                break
     finally:
-        # vehicles first (so their last telemetry goes out), the router last
-        for c in reversed(started):
-            if c.proc.poll() is None:
-                try:
-                    os.killpg(c.proc.pid, signal.SIGTERM)
-                except ProcessLookupError:
-                    pass
-        for c in reversed(started):
-            stop_group(c.proc)
+        if watch is not None:
+            watch.close()
+        children.close()  # vehicles first (their last telemetry goes out), the router last
         stop.restore()
         print("arena up: stopped", file=log, flush=True)
     return status if not stop.flag else 0

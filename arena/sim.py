@@ -1,46 +1,67 @@
-"""The deterministic lockstep simulator: M vehicles at 800 Hz with mocap, the offboard controller
-and both radio channels modelled, on a virtual clock (ARCHITECTURE.md, principles 1-3).
+"""The deterministic lockstep simulator: M vehicles at 800 Hz with mocap, the ground station and
+both radio channels modelled, on a virtual clock (docs/architecture.md, principles 1-3).
 
 It runs the very functions the live fleet runs (vehicle.firmware, vehicle.plant, mocap.model,
-arena.offboard, channels.link); only the transport differs: here messages wait in small per-vehicle
-queues until their arrival step. Vehicles are independent, so the batch is split across cores with
-``prange`` and each vehicle carries its own random streams: the same seeds give the same bytes
-whatever the thread count.
+arena.offboard, arena.stages, channels.link); only the transport differs: here messages wait in
+small per-vehicle queues until their arrival step. Vehicles are independent, so the batch is split
+across cores with ``prange`` and each vehicle carries its own random streams: the same seeds give
+the same bytes whatever the thread count.
 """
 
 from __future__ import annotations
 
+import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numba as nb
 import numpy as np
 
-from arena import offboard as ob
-from arena.missions import land
+from arena import offboard, stages
+from arena.stages import AT_TIME, X_CROSSES, fault_due
+from channels.faults import SIM_KINDS
 from channels.link import LINK, transit
 from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure
 from vehicle import firmware, plant
 from vehicle.jit import jit
-from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, IDLE, MOTORS_OFF, OFFBOARD
+from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, OFFBOARD
 from vehicle.records import Field, RecordSpec
 from vehicle.rng import seed_state
 from vehicle.rotation import euler_to_quat, quat_to_euler, quat_to_R
 
-# fault kinds and triggers
-NO_FAULT, MOCAP_OUTAGE, OCCLUSION, COMMAND_LOSS, DATA_LOSS = 0, 1, 2, 3, 4
-FAULT_KINDS = ("none", "mocap_outage", "occlusion", "command_loss", "data_loss")
-AT_TIME, X_CROSSES = 0, 1
-TRIGGERS = ("time", "x_crosses")
+FAULT_KINDS = ("none", *SIM_KINDS)  # the sim's fault_kind numbers (channels.faults vocabulary)
+NO_FAULT, MOCAP_OUTAGE, OCCLUSION, COMMAND_LOSS, DATA_LOSS = range(len(FAULT_KINDS))
+TRIGGERS = stages.TRIGGERS
+__all__ = ["AT_TIME", "X_CROSSES"]
 
 QUEUE = 16
-# recorded columns (every rec_every steps)
-REC_FIELDS = (
-    "t", "x", "y", "z", "vx", "vy", "vz", "phase",
-    "x_hat", "y_hat", "z_hat", "vx_hat", "vy_hat", "vz_hat",
-    "theta", "phi", "theta_hat", "phi_hat",
-)  # fmt: skip
-NREC = len(REC_FIELDS)
+
+
+class Rec(enum.IntEnum):
+    """The columns of a recording (M, n, NREC): true state, phase and onboard estimate."""
+
+    t = 0
+    x = 1
+    y = 2
+    z = 3
+    vx = 4
+    vy = 5
+    vz = 6
+    phase = 7
+    x_hat = 8
+    y_hat = 9
+    z_hat = 10
+    vx_hat = 11
+    vy_hat = 12
+    vz_hat = 13
+    theta = 14
+    phi = 15
+    theta_hat = 16
+    phi_hat = 17
+
+
+REC_FIELDS = tuple(c.name for c in Rec)
+NREC = len(Rec)
 
 SIM = RecordSpec(
     "sim",
@@ -48,8 +69,8 @@ SIM = RecordSpec(
         Field("q_cmd", 0.0, shape=(QUEUE, 7), doc="(arrival step, seq, c, p, q, r, mocap_ok)"),
         Field("q_upd", 0.0, shape=(QUEUE, 12), doc="(arrival step, seq, x..psi, stationary)"),
         Field("q_frame", 0.0, shape=(QUEUE, 9), doc="(arrival step, capture t, pose)"),
-        Field("fault_kind", 0, "i8"),
-        Field("trigger", 0, "i8"),
+        Field("fault_kind", 0, "i8", doc="FAULT_KINDS"),
+        Field("trigger", 0, "i8", doc="arena.stages AT_TIME | X_CROSSES"),
         Field("trigger_value", 0.0),
         Field("not_before", 0.0, doc="earliest fault onset, s"),
         Field("duration", math.inf, doc="fault duration, s (inf: never clears)"),
@@ -62,13 +83,6 @@ SIM = RecordSpec(
         Field("speed_after_hover", math.nan),
         Field("max_drift", 0.0),
         Field("phase_time", 0.0, shape=(5,)),
-        Field("data_silence", 0.5, doc="s without telemetry before the ground station lands"),
-        Field("t_data_down", math.nan, doc="since when the data channel is down"),
-        Field("landing_ordered", False, "?", doc="the ground station is landing the vehicle"),
-        Field("t_end", 10.0, doc="stop time, s"),
-        Field("t_after", 1.0, doc="keep running this long after landing, s"),
-        Field("done", False, "?"),
-        Field("t_done", math.nan),
         Field("k", 0, "i8", doc="next step index"),
     ],
 )
@@ -76,29 +90,36 @@ SIM = RecordSpec(
 
 @dataclass
 class Batch:
-    """All records of M simulated vehicles (each field an array with leading axis M)."""
+    """All records of M simulated vehicles (each field an array with leading axis M); the field
+    names are the parameter names of the batch kernel, which takes them by name."""
 
-    ps: np.ndarray
-    pp: np.ndarray
-    fw: np.ndarray
-    fp: np.ndarray
-    ms: np.ndarray
-    mp: np.ndarray
-    os: np.ndarray
-    op: np.ndarray
-    mission: np.ndarray
+    ps: np.ndarray  # plant state
+    pp: np.ndarray  # plant parameters
+    fw: np.ndarray  # firmware state
+    fp: np.ndarray  # firmware parameters
+    ms: np.ndarray  # mocap state
+    mp: np.ndarray  # mocap parameters
+    ob: np.ndarray  # ground station: offboard estimator + controller state
+    op: np.ndarray  # ground station: offboard parameters
+    mission: np.ndarray  # ground station: reference trajectory
+    gs: np.ndarray  # ground station: stage machine state
+    gp: np.ndarray  # ground station: stage machine parameters (the task)
     link_cmd: np.ndarray
     link_data: np.ndarray
     link_mocap: np.ndarray
-    sim: np.ndarray
+    sim: np.ndarray  # queues in flight, the trial's fault and what the metrics accumulate
 
     @property
     def m(self) -> int:
         return len(self.ps)
 
+    def records(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
 
 def new_batch(m: int, seeds: np.ndarray | int = 0) -> Batch:
-    """M vehicles hovering at 1 m under offboard control, every parameter at its default.
+    """M vehicles hovering at 1 m under offboard control, each flying a trial (task TRIAL, stage
+    MISSION), every parameter at its default.
 
     Callers then edit fields (error model, mission, faults) before :func:`prepare`.
     """
@@ -110,9 +131,11 @@ def new_batch(m: int, seeds: np.ndarray | int = 0) -> Batch:
         fp=firmware.FIRMWARE_PARAMS.new(m),
         ms=MOCAP_STATE.new(m),
         mp=MOCAP_PARAMS.new(m),
-        os=ob.OFFBOARD_STATE.new(m),
-        op=ob.OFFBOARD_PARAMS.new(m),
-        mission=ob.MISSION.new(m),
+        ob=offboard.OFFBOARD_STATE.new(m),
+        op=offboard.OFFBOARD_PARAMS.new(m),
+        mission=offboard.MISSION.new(m),
+        gs=stages.GROUND_STATE.new(m, stage=stages.MISSION, t_heard=0.0, has_home=True),
+        gp=stages.GROUND_PARAMS.new(m, task=stages.TRIAL, t_end=10.0),
         link_cmd=LINK.new(m, delay=0.005),
         link_data=LINK.new(m, delay=0.01625),
         link_mocap=LINK.new(m, delay=0.010),
@@ -148,7 +171,7 @@ def prepare(b: Batch) -> None:
       ground station's (delayed) estimate is on it.
     """
     for i in range(b.m):
-        mi, pp, fw, fp, os, op = b.mission[i], b.pp[i], b.fw[i], b.fp[i], b.os[i], b.op[i]
+        mi, pp, fw, fp, ob, op = b.mission[i], b.pp[i], b.fw[i], b.fp[i], b.ob[i], b.op[i]
         v = np.array(mi["v"], dtype=float)
         p0 = np.array(mi["p0"], dtype=float)  # where the ground station sees it
         # the newest frame is on average this old when the ground station uses it: the latency,
@@ -201,13 +224,13 @@ def prepare(b: Batch) -> None:
         fw["cmd_p"], fw["cmd_q"], fw["cmd_r"] = rate_cmd
         fw["cmd_mocap_ok"] = True
         fw["z_meas"] = x0[2]
-        os["pos"], os["vel"] = p0, v
-        os["quat"] = (qw, qx, qy, qz)
-        os["theta"], os["phi"], os["psi"] = theta, phi, -float(delta[2])
-        os["n_frames"] = 1000
-        os["t_frame"] = -lag  # its last frame was captured lag ago, at p0
-        os["t_frame_rx"] = 0.0
-        os["last_c"] = c_cmd
+        ob["pos"], ob["vel"] = p0, v
+        ob["quat"] = (qw, qx, qy, qz)
+        ob["theta"], ob["phi"], ob["psi"] = theta, phi, -float(delta[2])
+        ob["n_frames"] = 1000
+        ob["t_frame"] = -lag  # its last frame was captured lag ago, at p0
+        ob["t_frame_rx"] = 0.0
+        ob["last_c"] = c_cmd
         # integrators: at zero tracking error the controller's thrust vector must be c_cmd along
         # the current b3 and point along the desired b3_d = R exp(delta^) e3 = b3 + R (dy, -dx, 0)
         R = np.empty((3, 3))
@@ -219,7 +242,7 @@ def prepare(b: Batch) -> None:
         need = acc - ff - np.array([0.0, 0.0, float(op["g"])])
         ki = np.asarray(op["ki"], dtype=float)
         lim = float(op["i_limit"])
-        os["integral"] = np.clip(np.where(ki > 0, need / np.where(ki > 0, ki, 1.0), 0.0), -lim, lim)
+        ob["integral"] = np.clip(np.where(ki > 0, need / np.where(ki > 0, ki, 1.0), 0.0), -lim, lim)
 
 
 def _trim(pp, v: np.ndarray) -> tuple[float, float, float, float, tuple[float, float]]:
@@ -259,7 +282,8 @@ def recording(b: Batch, t_end: float, rec_every: int) -> np.ndarray:
 
 
 def advance(b: Batch, until_step: int, rec_every: int = 0, rec: np.ndarray | None = None) -> None:
-    """Step every vehicle from where it stands to step index ``until_step`` (or until done).
+    """Step every vehicle from where it stands to step index ``until_step`` (or until its trial
+    is over).
 
     Resumable: calling it in chunks gives the same bytes as one call, since each vehicle carries
     its own step index and random streams. ``rec`` comes from :func:`recording`.
@@ -267,41 +291,51 @@ def advance(b: Batch, until_step: int, rec_every: int = 0, rec: np.ndarray | Non
     if rec is None:
         rec = np.full((b.m, 1, NREC), np.nan, dtype=np.float32)
         rec_every = 0
-    _run(
-        b.ps, b.pp, b.fw, b.fp, b.ms, b.mp, b.os, b.op, b.mission,
-        b.link_cmd, b.link_data, b.link_mocap, b.sim, until_step, rec_every, rec,
-    )  # fmt: skip
+    _run(**b.records(), n_steps=until_step, rec_every=rec_every, rec=rec)
 
 
 def run(b: Batch, t_end: float, rec_every: int = 0) -> np.ndarray:
-    """Step every vehicle to t_end (or until done); return the recording (M, n, NREC)."""
-    b.sim["t_end"] = t_end
+    """Step every vehicle to t_end (its trial ends there at the latest); return the recording
+    (M, n, NREC)."""
+    b.gp["t_end"] = t_end
     rec = recording(b, t_end, rec_every)
     advance(b, int(round(t_end / float(b.fp["dt"][0]))), rec_every, rec)
     return rec if rec_every > 0 else rec[:, :0]
 
 
+def over(b: Batch) -> np.ndarray:
+    """Which vehicles' trials are over (the stage machine's DONE)."""
+    return b.gs["stage"] == stages.DONE
+
+
 @jit(parallel=True)
-def _run(ps, pp, fw, fp, ms, mp, os, op, mission, lc, ld, lm, sim, n_steps, rec_every, rec):
+def _run(
+    ps, pp, fw, fp, ms, mp, ob, op, mission, gs, gp, link_cmd, link_data, link_mocap, sim,
+    n_steps, rec_every, rec,
+):  # fmt: skip
     for i in nb.prange(ps.shape[0]):
         _run_one(
-            ps[i], pp[i], fw[i], fp[i], ms[i], mp[i], os[i], op[i], mission[i],
-            lc[i], ld[i], lm[i], sim[i], n_steps, rec_every, rec[i],
+            ps=ps[i], pp=pp[i], fw=fw[i], fp=fp[i], ms=ms[i], mp=mp[i], ob=ob[i], op=op[i],
+            mi=mission[i], gs=gs[i], gp=gp[i], lc=link_cmd[i], ld=link_data[i], lm=link_mocap[i],
+            sm=sim[i], n_steps=n_steps, rec_every=rec_every, rec=rec[i],
         )  # fmt: skip
 
 
 @jit
-def _run_one(ps, pp, fw, fp, ms, mp, os, op, mi, lc, ld, lm, sm, n_steps, rec_every, rec):
+def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps, rec_every, rec):
     dt = fp.dt
     frame = np.empty(7)
     upd = np.empty(10)
     cmd = np.empty(5)
     mocap_period = max(1, int(round(1.0 / (mp.rate_hz * dt))))
     k = sm.k
-    while k < n_steps and not sm.done:
+    while k < n_steps and gs.stage != stages.DONE:
         t = k * dt
         _faults(ps, fw, ms, lc, ld, sm, t)
-        _data_channel_watch(os, mi, ld, sm, t)
+        if not ld.down:  # the ground station hears the vehicle over the data channel
+            gs.t_heard = (k + 1) * dt
+            gs.phase = fw.phase
+        stages.supervise(gs, gp, ob, op, mi, t)
         # motion capture frame grab, then its trip to the ground station
         if k % mocap_period == 0 and measure(ms, mp, ps.pos, ps.quat, frame):
             d = transit(lm)
@@ -318,20 +352,20 @@ def _run_one(ps, pp, fw, fp, ms, mp, os, op, mi, lc, ld, lm, sm, n_steps, rec_ev
                 for c in range(7):
                     frame[c] = row[2 + c]
                 row[0] = -1.0
-                if ob.frame_received(os, op, frame, row[1], t, upd):
+                if offboard.frame_received(ob, op, frame, row[1], t, upd):
                     d = transit(ld)
                     if d >= 0.0:
                         u = _slot(sm.q_upd)
                         u[0] = k + round(d / dt)
-                        u[1] = os.upd_seq
+                        u[1] = ob.upd_seq
                         for c in range(10):
                             u[2 + c] = upd[c]
-        if ob.command_due(os, op, mi, t, cmd):
+        if stages.command(gs, ob, op, mi, t, cmd):
             d = transit(lc)
             if d >= 0.0:
                 u = _slot(sm.q_cmd)
                 u[0] = k + round(d / dt)
-                u[1] = os.cmd_seq
+                u[1] = ob.cmd_seq
                 for c in range(5):
                     u[2 + c] = cmd[c]
         # the vehicle: messages in, one firmware step, one plant step
@@ -350,7 +384,11 @@ def _run_one(ps, pp, fw, fp, ms, mp, os, op, mi, lc, ld, lm, sm, n_steps, rec_ev
         before = fw.phase
         firmware.step(fw, fp, ps.gyro, t)
         plant.step(ps, pp, fw.f_cmd, t, dt)
-        _metrics(ps, fw, sm, before, t, dt)
+        onset = not math.isnan(sm.t_onset)
+        if onset:
+            _observe(ps, fw, sm, before, dt)
+        if gp.task == stages.TRIAL:
+            stages.trial_end(gs, gp, stages.at_rest(ps.on_floor, fw.phase), onset, t, dt)
         if rec_every > 0 and k % rec_every == 0:
             _record(rec[k // rec_every], ps, fw, t)
         k += 1
@@ -371,14 +409,11 @@ def _slot(q):
 
 @jit
 def _faults(ps, fw, ms, lc, ld, sm, t: float) -> None:
+    """The trial's fault: its onset (arena.stages.fault_due), and its end after ``duration``."""
     if sm.fault_kind == NO_FAULT:
         return
     if not sm.fault_on and math.isnan(sm.t_onset):
-        fire = t >= sm.not_before and (
-            (sm.trigger == AT_TIME and t >= sm.trigger_value)
-            or (sm.trigger == X_CROSSES and ps.pos[0] >= sm.trigger_value)
-        )
-        if fire:
+        if fault_due(sm.trigger, sm.trigger_value, sm.not_before, t, ps.pos[0]):
             sm.fault_on = True
             sm.t_onset = t
             for j in range(3):
@@ -398,20 +433,6 @@ def _faults(ps, fw, ms, lc, ld, sm, t: float) -> None:
 
 
 @jit
-def _data_channel_watch(os, mi, ld, sm, t: float) -> None:
-    """The ground station hears the vehicle over the duplex data channel; silence for
-    ``data_silence`` means that channel failed, and it lands the vehicle (Section III)."""
-    if not ld.down:
-        sm.t_data_down = math.nan
-        return
-    if math.isnan(sm.t_data_down):
-        sm.t_data_down = t
-    if not sm.landing_ordered and t - sm.t_data_down >= sm.data_silence:
-        sm.landing_ordered = True
-        land(mi, os.pos[0], os.pos[1], os.pos[2], t, 0.5)
-
-
-@jit
 def _set_fault(ms, lc, ld, kind: int, on: bool) -> None:
     if kind == MOCAP_OUTAGE:
         ms.outage = on
@@ -424,43 +445,34 @@ def _set_fault(ms, lc, ld, kind: int, on: bool) -> None:
 
 
 @jit
-def _metrics(ps, fw, sm, before: int, t: float, dt: float) -> None:
-    if math.isnan(sm.t_onset):
-        if t + dt >= sm.t_end:
-            sm.done = True
-        return
+def _observe(ps, fw, sm, before: int, dt: float) -> None:
+    """After the onset, every step: what the trial's metrics need of the exact state
+    (arena.campaign.metrics)."""
     sm.phase_time[fw.phase] += dt
     dx = ps.pos[0] - sm.onset_pos[0]
     dy = ps.pos[1] - sm.onset_pos[1]
     sm.max_drift = max(sm.max_drift, math.sqrt(dx * dx + dy * dy))
     if before == EMERGENCY_HOVER and fw.phase == CRASH_LANDING and not ps.impacted:
         sm.speed_after_hover = math.sqrt(ps.vel[0] ** 2 + ps.vel[1] ** 2 + ps.vel[2] ** 2)
-    resting = ps.on_floor and (fw.phase == IDLE or fw.phase == MOTORS_OFF)
-    if resting and math.isnan(sm.t_done):
-        sm.t_done = t
-    if not resting:
-        sm.t_done = math.nan
-    if (not math.isnan(sm.t_done) and t - sm.t_done >= sm.t_after) or t + dt >= sm.t_end:
-        sm.done = True
 
 
 @jit
 def _record(r, ps, fw, t: float) -> None:
-    r[0] = t
-    r[1] = ps.pos[0]
-    r[2] = ps.pos[1]
-    r[3] = ps.pos[2]
-    r[4] = ps.vel[0]
-    r[5] = ps.vel[1]
-    r[6] = ps.vel[2]
-    r[7] = fw.phase
-    r[8] = fw.pos_hat[0]
-    r[9] = fw.pos_hat[1]
-    r[10] = fw.pos_hat[2]
+    r[Rec.t] = t
+    r[Rec.x] = ps.pos[0]
+    r[Rec.y] = ps.pos[1]
+    r[Rec.z] = ps.pos[2]
+    r[Rec.vx] = ps.vel[0]
+    r[Rec.vy] = ps.vel[1]
+    r[Rec.vz] = ps.vel[2]
+    r[Rec.phase] = fw.phase
+    r[Rec.x_hat] = fw.pos_hat[0]
+    r[Rec.y_hat] = fw.pos_hat[1]
+    r[Rec.z_hat] = fw.pos_hat[2]
     c, s = math.cos(fw.psi_hat), math.sin(fw.psi_hat)
-    r[11] = c * fw.v_hat[0] - s * fw.v_hat[1]
-    r[12] = s * fw.v_hat[0] + c * fw.v_hat[1]
-    r[13] = fw.v_hat[2]
-    _, r[14], r[15] = quat_to_euler(ps.quat[0], ps.quat[1], ps.quat[2], ps.quat[3])
-    r[16] = fw.theta_hat
-    r[17] = fw.phi_hat
+    r[Rec.vx_hat] = c * fw.v_hat[0] - s * fw.v_hat[1]
+    r[Rec.vy_hat] = s * fw.v_hat[0] + c * fw.v_hat[1]
+    r[Rec.vz_hat] = fw.v_hat[2]
+    _, r[Rec.theta], r[Rec.phi] = quat_to_euler(ps.quat[0], ps.quat[1], ps.quat[2], ps.quat[3])
+    r[Rec.theta_hat] = fw.theta_hat
+    r[Rec.phi_hat] = fw.phi_hat

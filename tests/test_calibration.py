@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from arena import sim
+from arena import sim, stages
 from vehicle import firmware, onboard, plant
 from vehicle import hummingbird as hb
 from vehicle.calibration import (
@@ -36,7 +36,7 @@ def run_chunks(b, t_end, chunk=0.25, every=None):
     t = float(b.sim["k"][0]) * hb.DT
     while t < t_end - 1e-9:
         t = min(t + chunk, t_end)
-        b.sim["done"] = False  # a fault-free run marks itself done at the end of each chunk
+        b.gs["stage"] = stages.MISSION  # each chunk ends the fault-free trial at its t_end: go on
         sim.run(b, t)
         if every is not None:
             every(b, t)
@@ -265,7 +265,7 @@ def test_frame_misalignment_from_the_hover_attitude():
     meas, true = [], []
 
     def look(b, t):
-        meas.append(np.stack([b.os["phi"], b.os["theta"]], -1))
+        meas.append(np.stack([b.ob["phi"], b.ob["theta"]], -1))
         true.append([quat_to_euler(*q)[:0:-1] for q in b.ps["quat"]])  # (phi, theta)
 
     run_chunks(b, 8.0, chunk=0.05, every=look)

@@ -63,19 +63,22 @@ fault = { kind = "mocap_outage", trigger = "x_crosses", at = 0.0 }
 
 
 @pytest.mark.parametrize("name", ["live_smoke", "examples"])
-def test_record_row_reproduces_trial_row_from_a_simulator_recording(name):
-    """metrics.record_row on the simulator's own 100 Hz recording gives trial_row's numbers
-    (to the recording's resolution): the live backend computes the same metrics."""
+def test_a_trial_measured_from_its_recording_gives_the_simulators_row(name):
+    """A simulated trial measured from its own 100 Hz recording, as a live trial is
+    (metrics.from_recording), gives the row of its exact measurement (metrics.from_batch), to the
+    recording's resolution: both backends' rows mean the same."""
     c = spec.load(f"campaigns/{name}.toml")
     r = runner.run(c)
     for t in r.trials:
         i = t.index
-        a = metrics.trial_row(r, t)
+        a = metrics.row(metrics.from_batch(r, t))
         rec = r.rec[i][~np.isnan(r.rec[i][:, 0])].astype(float)
         fw = r.batch.fw[i]
-        b = metrics.record_row(
-            t, rec, transitions(fw), int(fw["phase"]), float(r.batch.sim["t_onset"][i]),
-            float(rec[-1, 0]) + 0.01, landing_time=float(fw["landing_time"]),
+        b = metrics.row(
+            metrics.from_recording(
+                t, rec, transitions(fw), int(fw["phase"]), float(r.batch.sim["t_onset"][i]),
+                float(rec[-1, 0]) + 0.01, landing_time=float(fw["landing_time"]),
+            )
         )  # fmt: skip
         assert tuple(b) == metrics.NAMES
         for k in metrics.NAMES:

@@ -87,7 +87,7 @@ def test_commands_of_vehicles_taking_off_together_are_spread_over_the_ticks() ->
     t0 = 10.0
     tracks = [g.add(f"v{i + 1:02d}", t0) for i in range(50)]
     for tr in tracks:
-        g._takeoff(tr, t0)
+        g.take_off(tr, t0)
     per_tick, first, count = [], {}, {tr.vid: 0 for tr in tracks}
     for k in range(500):  # 1 s of 2 ms ticks
         t = t0 + 0.002 * k
@@ -111,7 +111,7 @@ def test_a_ground_station_stall_keeps_each_vehicle_on_its_own_phase() -> None:
     t0 = 10.0
     tracks = [g.add(f"v{i + 1:02d}", t0) for i in range(2)]
     for tr in tracks:
-        g._takeoff(tr, t0)
+        g.take_off(tr, t0)
     period = float(g.op["period"][0])
     sent: dict[str, list[float]] = {tr.vid: [] for tr in tracks}
 

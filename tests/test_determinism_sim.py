@@ -8,18 +8,20 @@ field (their dtypes are aligned, and numpy does not promise to copy the padding)
 
 from __future__ import annotations
 
+import dataclasses
+
 import numba
 import numpy as np
 import pytest
 
-from arena import missions, sim
+from arena import missions, sim, stages
 from vehicle import hummingbird as hb
+from vehicle.phases import MOTORS_OFF, OFFBOARD
 
 T_END = 6.0
 REC_EVERY = 8
 SEEDS = [11, 22, 33, 44, 55]
-RECORDS = ("ps", "pp", "fw", "fp", "ms", "mp", "os", "op", "mission")
-RECORDS += ("link_cmd", "link_data", "link_mocap", "sim")
+RECORDS = tuple(f.name for f in dataclasses.fields(sim.Batch))
 
 # one row per vehicle: every source of randomness on, and every kind of fault
 REAL = {
@@ -98,8 +100,8 @@ def test_the_scenarios_do_what_they_say(reference):
     b, rec = reference
     assert np.isfinite(b.sim["t_onset"]).all()
     assert b.fw["n_transitions"].min() >= 1
-    assert b.fw["phase"][4] == sim.MOTORS_OFF  # 1.2 rad corrupt pitch fails the gate
-    assert b.fw["phase"][0] == sim.OFFBOARD  # mocap came back
+    assert b.fw["phase"][4] == MOTORS_OFF  # 1.2 rad corrupt pitch fails the gate
+    assert b.fw["phase"][0] == OFFBOARD  # mocap came back
     assert b.link_cmd["dropped"][2] > 0 and b.link_mocap["dropped"][3] > 0
     assert rec.shape == (5, int(round(T_END / hb.DT)) // REC_EVERY + 1, sim.NREC)
     assert len({rec[i, :, 1:7].tobytes() for i in range(5)}) == 5
@@ -161,7 +163,7 @@ def test_running_in_chunks_is_the_same_run(record_diff):
     sim.run(whole, 4.0)
     parts = build(specs, seeds)
     for t in np.arange(0.25, 4.0 + 1e-9, 0.25):
-        parts.sim["done"] = False
+        parts.gs["stage"] = stages.MISSION  # reopen the trial each chunk ended
         sim.run(parts, float(t))
     assert whole.fw["n_calibrations"].min() >= 1  # a calibration window completed in there
     for i in range(2):

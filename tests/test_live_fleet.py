@@ -515,7 +515,7 @@ def test_arena_up_supervises_and_stops_everything(tmp_path):
     a = LiveArena(tmp_path)
     log = open(tmp_path / "up.log", "wb")
     up = subprocess.Popen(
-        [*ARENA, "up", "--vehicles", "2", "--port", str(a.port),
+        [*ARENA, "up", "--vehicles", "2", "--router-port", str(a.port),
          "--mission", "hover", "--no-dashboard"],
         cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
     )  # fmt: skip
@@ -580,21 +580,12 @@ def test_ground_stage_machine_takeoff_mission_data_loss_landing():
     import numpy as np
 
     from arena import ground
-    from channels import messages as msg
 
     g = ground.Ground(ground.MissionSpec(kind="hover", height=1.0))
     tr = g.add("v01", 0.0)
-    assert tr.home == (-3.0, -3.0) and tr.stage == ground.WAIT
+    assert tuple(g.gs["home"][tr.index]) == (-3.0, -3.0) and g.stage("v01") == "wait"
     frames, upd, due = np.zeros((1, 9)), np.zeros((1, 10)), np.zeros(1, dtype=np.bool_)
     state = {"t": 0.0, "z": 0.0}
-
-    def tel(phase, reason="none"):
-        return msg.Telemetry(
-            seq=1, id="v01", t=state["t"], phase=phase, reason=reason, x=-3.0, y=-3.0,
-            z=state["z"], vx=0.0, vy=0.0, vz=0.0, phi=0.0, theta=0.0, psi=0.0, cmd_age=0.0,
-            update_age=0.0, mocap_ok=True, rejected_cmd=0, rejected_update=0,
-            rejected_decode=0, stale_cmd=0, steps=0, late_steps=0,
-        )  # fmt: skip
 
     def run(seconds, phase=None, reason="none"):
         cmds = []
@@ -602,29 +593,29 @@ def test_ground_stage_machine_takeoff_mission_data_loss_landing():
         while state["t"] < end:
             t = state["t"]
             frames[0] = (tr.index, t, -3.0, -3.0, state["z"], 1.0, 0.0, 0.0, 0.0)
-            ground.ingest(g.os, g.op, frames, 1, t, upd, due)
+            g.ingest(frames, 1, t, upd, due)
             if phase is not None:
-                g.telemetry(tel(phase, reason), t)
+                g.heard("v01", phase, reason, t)
             g.update_stages(t)
             cmds += [c.copy() for _, c in g.step_commands(t)]
             state["t"] += 0.005
         return cmds
 
     assert run(0.5, "idle", "calibrating") == []  # no command while it calibrates
-    assert tr.stage == ground.WAIT
+    assert g.stage("v01") == "wait"
     cmds = run(0.2, "idle")
-    assert tr.stage == ground.TAKEOFF and cmds and all(c[4] == 1.0 for c in cmds)
+    assert g.stage("v01") == "takeoff" and cmds and all(c[4] == 1.0 for c in cmds)
     state["z"] = 1.0
     run(2.0, "offboard")
-    assert tr.stage == ground.MISSION
+    assert g.stage("v01") == "mission"
     assert tuple(g.mission["p0"][tr.index]) == (-3.0, -3.0, 1.0)
     run(1.2)  # telemetry stops: the data channel is lost
-    assert tr.stage == ground.LANDING
+    assert g.stage("v01") == "landing"
     assert g.mission["v"][tr.index][2] < 0.0  # a normal descent, commands still flowing
     state["z"] = 0.0
     cmds = run(0.3)
-    assert tr.stage == ground.LANDED and cmds[-1][0] == 0.0  # motors to idle on the floor
+    assert g.stage("v01") == "landed" and cmds[-1][0] == 0.0  # motors to idle on the floor
     run(0.5)
-    assert tr.stage == ground.GROUNDED and run(0.5) == []  # no more commands: it idles
+    assert g.stage("v01") == "grounded" and run(0.5) == []  # no more commands: it idles
     run(1.2, "idle")  # data channel back, the vehicle idles on the floor
-    assert tr.stage == ground.TAKEOFF
+    assert g.stage("v01") == "takeoff"

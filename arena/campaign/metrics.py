@@ -10,14 +10,15 @@ from __future__ import annotations
 import csv
 import json
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from arena import sim
 from arena.atomic import atomic_write
 from arena.campaign import analytic, compare
 from arena.campaign.runner import Result, Trial
+from arena.sim import Rec
 from vehicle.firmware import transitions
 from vehicle.phases import (
     CRASH_LANDING,
@@ -116,7 +117,7 @@ def _first(tr, t_from: float, pred) -> tuple[float, int, int, int] | None:
     return None
 
 
-def _phase_at(tr, t: float, final_phase: int) -> int:
+def phase_at(tr, t: float, final_phase: int) -> int:
     """The phase in force during the step that starts at t (transitions log, oldest first)."""
     ph = tr[0][1] if tr else final_phase
     for tt, _, dst, _ in tr:
@@ -135,8 +136,33 @@ def _interp(rec: np.ndarray, col: int, t: float) -> float:
     return float(np.interp(t, ts, rec[ok, col].astype(float)))
 
 
-_Z = sim.REC_FIELDS.index("z")
-_VX = sim.REC_FIELDS.index("vx")
+_T, _X, _Y, _Z, _VX = Rec.t, Rec.x, Rec.y, Rec.z, Rec.vx
+PHASE_NAMES = ("offboard", "emergency_hover", "crash_landing", "idle", "motors_off")
+
+
+@dataclass
+class Flown:
+    """What one flown trial leaves behind, whichever backend flew it: the input of :func:`row`.
+
+    Times are on the trial clock. The simulator measures the exact state at every step
+    (:func:`from_batch`); a live trial is measured from its recording (:func:`from_recording`).
+    """
+
+    trial: Trial
+    rec: np.ndarray  # Rec columns on the trial clock, oldest first (NaN rows: not recorded)
+    transitions: list  # (t, src, dst, reason) of the supervisor, oldest first
+    final_phase: int  # the phase at the end of the run
+    t_onset: float  # when the fault took effect; NaN: it never did
+    onset_pos: np.ndarray  # (3,) true position at onset
+    onset_speed: float  # |v| at onset
+    phase_time: np.ndarray  # (5,) s in each phase from onset to the end of the run
+    max_drift: float  # largest horizontal distance from the onset position
+    speed_after_hover: float  # |v| as the emergency hover ended; NaN if it did not run its time
+    t_impact: float  # first floor contact after onset; NaN if none
+    v_impact: float  # |v| at that contact
+    left_arena: bool  # crossed the nets
+    landing_time: float  # the crash landing's planned duration, s (NaN: unknown)
+    dt: float  # onboard step, s
 
 
 def _first_impact(rec: np.ndarray, ps, t_on: float, dt_rec: float) -> tuple[float, float]:
@@ -159,56 +185,80 @@ def _first_impact(rec: np.ndarray, ps, t_on: float, dt_rec: float) -> tuple[floa
     return t_rec, float(np.sqrt(np.sum(prev[_VX : _VX + 3].astype(float) ** 2)))
 
 
-def trial_row(r: Result, t: Trial) -> dict[str, Any]:
-    """The metrics of one trial (a trials.csv row, unformatted)."""
+def from_batch(r: Result, t: Trial) -> Flown:
+    """A simulated trial: the kernel's exact measurements (arena.sim._observe) and the plant's
+    touchdown, with the 100 Hz recording for what needs a trajectory."""
     b, i = r.batch, t.index
     s, ps, fw = b.sim[i], b.ps[i], b.fw[i]
     dt = float(b.fp["dt"][i])
     rec = r.rec[i]
-    tr = transitions(fw)
-    row: dict[str, Any] = dict.fromkeys(NAMES, math.nan)
-    row.update(
+    t_on = float(s["t_onset"])
+    t_imp, v_imp = (math.nan, math.nan)
+    if not math.isnan(t_on):
+        t_imp, v_imp = _first_impact(rec, ps, t_on, r.rec_every * dt)
+    return Flown(
+        trial=t,
+        rec=rec,
+        transitions=transitions(fw),
+        final_phase=int(fw["phase"]),
+        t_onset=t_on,
+        onset_pos=np.asarray(s["onset_pos"], dtype=float),
+        onset_speed=float(s["onset_speed"]),
+        phase_time=np.asarray(s["phase_time"], dtype=float),
+        max_drift=float(s["max_drift"]),
+        speed_after_hover=float(s["speed_after_hover"]),
+        t_impact=t_imp,
+        v_impact=v_imp,
+        left_arena=bool(ps["left_arena"]),
+        landing_time=float(fw["landing_time"]),
+        dt=dt,
+    )
+
+
+def row(f: Flown) -> dict[str, Any]:
+    """The metrics of one trial (a trials.csv row, unformatted), for either backend."""
+    t, tr, rec, dt = f.trial, f.transitions, f.rec, f.dt
+    out: dict[str, Any] = dict.fromkeys(NAMES, math.nan)
+    out.update(
         case=t.case, variant=t.variant, seed=t.seed, trial=t.trial,
-        initial_speed=t.initial_speed, gate_reason="", left_arena=int(bool(ps["left_arena"])),
+        initial_speed=t.initial_speed, gate_reason="", left_arena=int(f.left_arena),
         gyro_bias_p=t.gyro_bias[0], gyro_bias_q=t.gyro_bias[1], gyro_bias_r=t.gyro_bias[2],
         gamma_1=t.gamma[0], gamma_2=t.gamma[1], gamma_3=t.gamma[2], gamma_4=t.gamma[3],
     )  # fmt: skip
-    names = ("offboard", "emergency_hover", "crash_landing", "idle", "motors_off")
-    for ph, name in enumerate(names):
-        row[f"time_{name}"] = float(s["phase_time"][ph])
-    t_on = float(s["t_onset"])
+    for ph, name in enumerate(PHASE_NAMES):
+        out[f"time_{name}"] = float(f.phase_time[ph])
+    t_on = f.t_onset
     if math.isnan(t_on):
-        row["outcome"] = "no_fault"
-        return row
-    onset_speed = float(s["onset_speed"])
-    row.update(t_onset=t_on, onset_speed=onset_speed, max_drift=float(s["max_drift"]))
-    row["speed_after_hover"] = float(s["speed_after_hover"])
+        out["outcome"] = "no_fault"
+        return out
+    out.update(t_onset=t_on, onset_speed=f.onset_speed, max_drift=f.max_drift)
+    out["speed_after_hover"] = f.speed_after_hover
 
     entry = _first(tr, t_on, lambda x: x[1] == OFFBOARD)
     gate_failed = entry is not None and entry[2] == MOTORS_OFF
     if entry is not None:
-        row["gate_reason"] = "passed" if entry[2] == EMERGENCY_HOVER else REASONS[entry[3]]
+        out["gate_reason"] = "passed" if entry[2] == EMERGENCY_HOVER else REASONS[entry[3]]
     hover_end = _first(tr, t_on, lambda x: x[1] == EMERGENCY_HOVER and x[3] == R_HOVER_ELAPSED)
     handback = _first(tr, t_on, lambda x: x[2] == OFFBOARD and x[3] == R_CAUSE_CLEARED)
 
-    t_imp, v_imp = _first_impact(rec, ps, t_on, r.rec_every * dt)
+    t_imp, v_imp = f.t_impact, f.v_impact
     if not math.isnan(t_imp):
-        row["impact_speed"] = v_imp
-        row["time_to_floor"] = t_imp - t_on
-        if onset_speed >= 0.1:
-            row["ke_reduction"] = 1.0 - v_imp**2 / onset_speed**2
+        out["impact_speed"] = v_imp
+        out["time_to_floor"] = t_imp - t_on
+        if f.onset_speed >= 0.1:
+            out["ke_reduction"] = 1.0 - v_imp**2 / f.onset_speed**2
     if hover_end is not None and (math.isnan(t_imp) or hover_end[0] < t_imp):
         t_he = hover_end[0]
-        row["climb_in_hover"] = _interp(rec, _Z, t_he) - float(s["onset_pos"][2])
+        out["climb_in_hover"] = _interp(rec, _Z, t_he) - float(f.onset_pos[2])
         if t.initial_speed > 0.0:
-            row["final_vx_sign"] = float(np.sign(_interp(rec, _VX, t_he)))
+            out["final_vx_sign"] = float(np.sign(_interp(rec, _VX, t_he)))
 
     if handback is not None and (math.isnan(t_imp) or handback[0] < t_imp):
         outcome = "recovered"
     elif gate_failed:
         outcome = "ballistic"
     elif not math.isnan(t_imp):
-        phase = _phase_at(tr, t_imp - 0.5 * dt, int(fw["phase"]))
+        phase = phase_at(tr, t_imp - 0.5 * dt, f.final_phase)
         outcome = {
             EMERGENCY_HOVER: "floor_in_hover",
             CRASH_LANDING: "landed",
@@ -218,18 +268,19 @@ def trial_row(r: Result, t: Trial) -> dict[str, Any]:
         }[phase]
         if phase == CRASH_LANDING:
             end = _first(tr, t_imp - 0.5 * dt, lambda x: x[3] == R_LANDING_ELAPSED)
-            if end is None and hover_end is not None:  # the run stopped before the landing did
-                end = (hover_end[0] + float(fw["landing_time"]),)
+            if end is None and hover_end is not None and not math.isnan(f.landing_time):
+                end = (hover_end[0] + f.landing_time,)  # the run stopped before the landing did
             if end is not None and end[0] - t_imp > LANDING_TOLERANCE:
                 outcome = "floor_in_landing"
     else:
         outcome = "airborne"
-    row["outcome"] = outcome
-    return row
+    out["outcome"] = outcome
+    return out
 
 
 def trial_rows(r: Result) -> list[dict[str, Any]]:
-    return [trial_row(r, t) for t in r.trials]
+    """The trials.csv rows of a simulator run."""
+    return [row(from_batch(r, t)) for t in r.trials]
 
 
 def _fmt(name: str, value: Any) -> str:
@@ -340,15 +391,7 @@ def write_summary_json(path, summary: dict[str, Any]) -> None:
         f.write(text)
 
 
-# ------------------------------------------------------------------ rows from recorded arrays
-# The live backend (arena.campaign.live) has no simulator batch: it records the true state
-# (200 Hz truth messages), the supervisor's transitions (telemetry) and its own fault timing, all
-# mapped to the trial's clock (0 = the moment the simulator's trial would start). The function
-# below computes the same columns from those plain arrays, with the definitions of trial_row and
-# of the simulator's in-kernel metrics (arena.sim._metrics), which it replays from the recording.
-
-_X = sim.REC_FIELDS.index("x")
-_Y = sim.REC_FIELDS.index("y")
+# ------------------------------------------------------------ a trial measured from a recording
 
 
 def _rec_speed(rec: np.ndarray, j: int) -> float:
@@ -360,7 +403,7 @@ def _rec_interp_speed(rec: np.ndarray, t: float) -> float:
     return float(math.sqrt(sum(x * x for x in v)))
 
 
-def record_row(
+def from_recording(
     t: Trial,
     rec: np.ndarray,
     tr: list[tuple[float, int, int, int]],
@@ -370,20 +413,21 @@ def record_row(
     *,
     dt: float = 1.25e-3,
     landing_time: float = math.nan,
-) -> dict[str, Any]:
-    """The metrics of one trial (a trials.csv row, unformatted) from plain recorded arrays.
+) -> Flown:
+    """A trial flown live, measured from plain recorded arrays with the definitions the
+    simulator measures by (arena.sim._observe).
 
-    ``rec`` rows follow :data:`arena.sim.REC_FIELDS` (only t, x, y, z, vx, vy, vz are used) on
-    the trial clock, positions relative to the trial's own line (y = 0 on its line), oldest
-    first, at the truth rate; ``tr`` is the transitions log (t, src, dst, reason) on the same
-    clock; ``final_phase`` the last phase seen; ``t_onset`` when the fault took effect (NaN: it
-    never did); ``t_stop`` when the run stopped (duration, or 1 s of rest after the landing, as
-    the simulator's ``t_after``). Differences from :func:`trial_row`, forced by a recording:
+    ``rec`` rows are Rec columns (only t, x, y, z, vx, vy, vz are used) on the trial clock,
+    positions relative to the trial's own line (y = 0 on its line), oldest first, at the truth
+    rate; ``tr`` is the transitions log (t, src, dst, reason) on the same clock; ``final_phase``
+    the last phase seen; ``t_onset`` when the fault took effect (NaN: it never did); ``t_stop``
+    when the run stopped. What a recording cannot give exactly is estimated:
 
-    * the first floor contact is found between the last recorded sample above the floor and the
-      first at z <= 0 after onset, extrapolating the last interval's height and acceleration
-      (the plant's exact touchdown time and speed are not published);
-    * speed_after_hover, onset speed and position are interpolated at the logged times.
+    * the first floor contact lies between the last sample above the floor and the first at
+      z <= 0 after onset, extrapolating the last interval's height and acceleration (the plant's
+      exact touchdown is not published);
+    * the time per phase comes from the transitions; speeds and the onset position are
+      interpolated at the logged times.
     """
     from arena.campaign.spec import ARENA_HALF
 
@@ -391,39 +435,40 @@ def record_row(
     rec = rec[ok]
     rec = rec[rec[:, 0] <= t_stop + 1e-9]
     ts = rec[:, 0].astype(float)
-    row: dict[str, Any] = dict.fromkeys(NAMES, math.nan)
     out_of = (np.abs(rec[:, _X]) > ARENA_HALF) | (np.abs(rec[:, _Y]) > ARENA_HALF)
-    row.update(
-        case=t.case, variant=t.variant, seed=t.seed, trial=t.trial,
-        initial_speed=t.initial_speed, gate_reason="", left_arena=int(bool(out_of.any())),
-        gyro_bias_p=t.gyro_bias[0], gyro_bias_q=t.gyro_bias[1], gyro_bias_r=t.gyro_bias[2],
-        gamma_1=t.gamma[0], gamma_2=t.gamma[1], gamma_3=t.gamma[2], gamma_4=t.gamma[3],
-    )  # fmt: skip
-    names = ("offboard", "emergency_hover", "crash_landing", "idle", "motors_off")
-    for name in names:
-        row[f"time_{name}"] = 0.0
+    flown = Flown(
+        trial=t,
+        rec=rec,
+        transitions=tr,
+        final_phase=final_phase,
+        t_onset=math.nan,
+        onset_pos=np.full(3, math.nan),
+        onset_speed=math.nan,
+        phase_time=np.zeros(len(PHASE_NAMES)),
+        max_drift=math.nan,
+        speed_after_hover=math.nan,
+        t_impact=math.nan,
+        v_impact=math.nan,
+        left_arena=bool(out_of.any()),
+        landing_time=landing_time,
+        dt=dt,
+    )
     t_on = float(t_onset)
     if math.isnan(t_on) or not len(ts):
-        row["outcome"] = "no_fault"
-        return row
-    # time per phase from onset to the end of the run (the simulator's phase_time)
+        return flown
+    # time per phase from onset to the end of the run
     edges = [t_on] + [x[0] for x in tr if t_on < x[0] < t_stop] + [t_stop]
     for a, b in zip(edges[:-1], edges[1:], strict=True):
         if b > a:
-            ph = _phase_at(tr, a, final_phase)
-            row[f"time_{names[ph]}"] += b - a
-    onset_pos = [_interp(rec, _X + k, t_on) for k in range(3)]
-    onset_speed = _rec_interp_speed(rec, t_on)
+            flown.phase_time[phase_at(tr, a, final_phase)] += b - a
+    flown.t_onset = t_on
+    flown.onset_pos = np.array([_interp(rec, _X + k, t_on) for k in range(3)])
+    flown.onset_speed = _rec_interp_speed(rec, t_on)
     after = ts >= t_on
-    drift = np.hypot(rec[after, _X] - onset_pos[0], rec[after, _Y] - onset_pos[1])
-    row.update(
-        t_onset=t_on,
-        onset_speed=onset_speed,
-        max_drift=float(drift.max()) if len(drift) else 0.0,
-    )
+    drift = np.hypot(rec[after, _X] - flown.onset_pos[0], rec[after, _Y] - flown.onset_pos[1])
+    flown.max_drift = float(drift.max()) if len(drift) else 0.0
 
     hit = np.flatnonzero(after & (rec[:, _Z] <= 0.0))
-    t_imp = v_imp = math.nan
     if len(hit):
         j = int(hit[0])
         t_imp = float(ts[j])
@@ -438,48 +483,9 @@ def record_row(
             acc = (v0 - rec[p - 1, _VX : _VX + 3].astype(float)) / float(ts[p] - ts[p - 1])
             t_imp = float(ts[p]) + dt_t
             v_imp = float(np.sqrt(np.sum((v0 + acc * dt_t) ** 2)))
+        flown.t_impact, flown.v_impact = t_imp, v_imp
 
-    entry = _first(tr, t_on, lambda x: x[1] == OFFBOARD)
-    gate_failed = entry is not None and entry[2] == MOTORS_OFF
-    if entry is not None:
-        row["gate_reason"] = "passed" if entry[2] == EMERGENCY_HOVER else REASONS[entry[3]]
-    hover_end = _first(tr, t_on, lambda x: x[1] == EMERGENCY_HOVER and x[3] == R_HOVER_ELAPSED)
-    handback = _first(tr, t_on, lambda x: x[2] == OFFBOARD and x[3] == R_CAUSE_CLEARED)
     to_landing = _first(tr, t_on, lambda x: x[1] == EMERGENCY_HOVER and x[2] == CRASH_LANDING)
-    if to_landing is not None and (math.isnan(t_imp) or to_landing[0] < t_imp):
-        row["speed_after_hover"] = _rec_interp_speed(rec, to_landing[0])
-
-    if not math.isnan(t_imp):
-        row["impact_speed"] = v_imp
-        row["time_to_floor"] = t_imp - t_on
-        if onset_speed >= 0.1:
-            row["ke_reduction"] = 1.0 - v_imp**2 / onset_speed**2
-    if hover_end is not None and (math.isnan(t_imp) or hover_end[0] < t_imp):
-        t_he = hover_end[0]
-        row["climb_in_hover"] = _interp(rec, _Z, t_he) - onset_pos[2]
-        if t.initial_speed > 0.0:
-            row["final_vx_sign"] = float(np.sign(_interp(rec, _VX, t_he)))
-
-    if handback is not None and (math.isnan(t_imp) or handback[0] < t_imp):
-        outcome = "recovered"
-    elif gate_failed:
-        outcome = "ballistic"
-    elif not math.isnan(t_imp):
-        phase = _phase_at(tr, t_imp - 0.5 * dt, final_phase)
-        outcome = {
-            EMERGENCY_HOVER: "floor_in_hover",
-            CRASH_LANDING: "landed",
-            IDLE: "landed",
-            MOTORS_OFF: "ballistic",
-            OFFBOARD: "landed_by_ground",
-        }[phase]
-        if phase == CRASH_LANDING:
-            end = _first(tr, t_imp - 0.5 * dt, lambda x: x[3] == R_LANDING_ELAPSED)
-            if end is None and hover_end is not None and not math.isnan(landing_time):
-                end = (hover_end[0] + landing_time,)
-            if end is not None and end[0] - t_imp > LANDING_TOLERANCE:
-                outcome = "floor_in_landing"
-    else:
-        outcome = "airborne"
-    row["outcome"] = outcome
-    return row
+    if to_landing is not None and (math.isnan(flown.t_impact) or to_landing[0] < flown.t_impact):
+        flown.speed_after_hover = _rec_interp_speed(rec, to_landing[0])
+    return flown

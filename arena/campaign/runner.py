@@ -66,7 +66,9 @@ def trial_seed(seed: int, case_index: int, trial: int) -> int:
     return int(state >> np.uint64(1))
 
 
-def _fault_fields(c: Campaign, case: Case) -> dict[str, float]:
+def fault_fields(c: Campaign, case: Case) -> dict[str, float]:
+    """A case's fault as the simulator's SIM fields: its kind, and the trigger both backends test
+    with arena.stages.fault_due."""
     f = case.fault
     if f is None:
         return {"fault_kind": sim.NO_FAULT}
@@ -138,7 +140,7 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
         op = b.op[i]
         set_feedforward(op, v)
         op["update_period"] = 1.0 / lk.update_rate_hz
-        b.os[i]["t_next_update"] = update_phase(t.seed, 1.0 / lk.update_rate_hz)
+        b.ob[i]["t_next_update"] = update_phase(t.seed, 1.0 / lk.update_rate_hz)
         fp = b.fp[i]
         for key, value in fw_fields.items():
             fp[key] = value
@@ -150,7 +152,7 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
         mi["kind"] = LINE
         mi["p0"] = (c.start_x(case), 0.0, c.height)
         mi["v"] = (case.initial_speed, 0.0, 0.0)
-        for key, value in _fault_fields(c, case).items():
+        for key, value in fault_fields(c, case).items():
             b.sim[i][key] = value
     sim.prepare(b)
     return b, trials
@@ -169,7 +171,7 @@ def simulate(
     """
     dt = float(b.fp["dt"][0])
     n_steps = int(round(duration / dt))
-    b.sim["t_end"] = duration
+    b.gp["t_end"] = duration
     rec = sim.recording(b, duration, rec_every)
     per_call = max(1, int(round(chunk / dt)))
     k = 0
@@ -178,7 +180,7 @@ def simulate(
         sim.advance(b, k, rec_every, rec)
         if progress is not None:
             progress(k / n_steps)
-        if bool(b.sim["done"].all()):
+        if bool(sim.over(b).all()):
             break
     if progress is not None:
         progress(1.0)

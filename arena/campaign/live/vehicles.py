@@ -1,0 +1,64 @@
+"""The vehicle process of one live flight: each vehicle flies its own trial's error model.
+
+`arena vehicle` draws each vehicle's errors from its id; a campaign's vehicles instead fly the
+very gyro bias and thrust factors the simulator draws for their trials' seeds, and the campaign's
+[firmware]. The campaign writes them to a JSON file and starts
+``python -m arena.campaign.live.vehicles FILE``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from arena.campaign.live.plan import Flight, firmware_params, trial_vehicle
+from arena.campaign.spec import Campaign
+from vehicle.config import Vehicle, to_builtins
+from vehicle.errormodel import ErrorDraw
+
+
+def write_spec(path: Path, c: Campaign, flight: Flight, connect: list[str], arena: str) -> Path:
+    """The flight's vehicles, for :func:`main`: ids, endpoints, firmware and each one's draw."""
+    spec = {
+        "ids": [lane.vid for lane in flight.lanes],
+        "connect": connect,
+        "arena": arena,
+        "firmware_params": firmware_params(c),
+        "draws": [
+            {
+                "model": to_builtins(trial_vehicle(c, lane.trial)),
+                "gyro_bias": list(lane.trial.gyro_bias),
+                "gamma": list(lane.trial.gamma),
+            }
+            for lane in flight.lanes
+        ],
+    }
+    path.write_text(json.dumps(spec))
+    return path
+
+
+def argv(path: Path) -> list[str]:
+    return [sys.executable, "-m", "arena.campaign.live.vehicles", str(path)]
+
+
+def main(path: str) -> int:
+    from arena import vehicle_process
+
+    a = json.loads(Path(path).read_text())
+    draws = [
+        ErrorDraw(
+            msgspec.convert(d["model"], Vehicle), np.array(d["gyro_bias"]), np.array(d["gamma"])
+        )
+        for d in a["draws"]
+    ]
+    return vehicle_process.run(
+        a["ids"], a["connect"], a["arena"], firmware_params=a["firmware_params"], draws=draws
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1]))

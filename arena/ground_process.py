@@ -1,0 +1,189 @@
+"""The live ground station (`arena offboard`): :class:`arena.ground.Ground` over Zenoh.
+
+Each 2 ms tick reads as
+
+* **inputs**: liveliness (vehicles appear and go), telemetry (what each vehicle says of itself)
+  and the mocap service's batches (one per frame, every visible vehicle);
+* **step**: frames into the estimator, a state update due at 10 Hz per vehicle; the stage machine
+  (arena.stages) at 125 Hz; the commands due at 60 Hz per vehicle;
+* **outputs**: state updates (reliable) and commands (real-time priority, dropped rather than
+  queued under congestion), each through its vehicle's link model (faults);
+* **faults**: the fault table's link state of every vehicle.
+
+``MissionSpec.feedforward`` is the drag the controller feeds forward for every vehicle (`arena
+offboard --model`: the model the fleet flies), as the simulator does.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from arena.ground import Ground, MissionSpec, Track, warm_up
+from channels import fault_board, keys
+from channels import messages as msg
+from channels import session as zs
+from channels.link import LinkedPublisher, reset_link, set_link
+from channels.link import warm_up as warm_up_link
+from channels.runtime import Pacer, SignalStop, freeze_gc, realtime, rt_priority, undeclare_quietly
+
+TICK = 0.002  # s
+STAGES_EVERY = 4  # ticks: the stage machine at 125 Hz is plenty (its timeouts are >= 0.5 s)
+FRAMES_PER_TICK = 4096
+
+
+def update_message(seq: int, u: list[float]) -> msg.StateUpdate:
+    """A state update from offboard.frame_received's (x, y, z, vx, vy, vz, phi, theta, psi,
+    stationary)."""
+    return msg.StateUpdate(
+        seq=seq, x=u[0], y=u[1], z=u[2], vx=u[3], vy=u[4], vz=u[5],
+        phi=u[6], theta=u[7], psi=u[8], stationary=bool(u[9] > 0.5),
+    )  # fmt: skip
+
+
+def command_message(seq: int, c: np.ndarray) -> msg.Command:
+    """A command from (c, p, q, r, mocap_ok), stamped with the sender's clock for latency."""
+    return msg.Command(
+        seq=seq,
+        c=float(min(max(c[0], 0.0), msg.MAX_THRUST)),
+        p=float(c[1]),
+        q=float(c[2]),
+        r=float(c[3]),
+        mocap_ok=bool(c[4] > 0.5),
+        sent_ns=time.time_ns(),
+    )
+
+
+def run(
+    connect,
+    arena: str = "fma",
+    spec: MissionSpec | None = None,
+    duration: float = 0.0,
+    listen=None,
+    log=sys.stderr,
+) -> int:
+    spec = spec or MissionSpec()
+    g = Ground(spec)
+    frames = np.zeros((FRAMES_PER_TICK, 9))
+    upd = np.zeros((FRAMES_PER_TICK, 10))
+    due = np.zeros(FRAMES_PER_TICK, dtype=np.bool_)
+    warm_up(g, frames, upd, due)
+    warm_up_link()
+
+    priority = rt_priority()
+    realtime(priority // 2)  # Zenoh's threads inherit it: commands leave without queueing
+    session = zs.open_session(connect=connect, listen=listen)
+    # the mocap service's batches, not the per-vehicle keys: one decode per frame, and no
+    # subscriber on the per-vehicle keys, so the mocap service does not publish them for us
+    poses = zs.queue_subscriber(session, keys.batch(arena, keys.MOCAP_SOURCE, "mocap"), 4096)
+    tels = zs.queue_subscriber(session, keys.telemetry(arena, "*"), 16384)
+    alive = zs.liveliness_subscriber(session, keys.alive(arena, "vehicle", "*"))
+    faults = fault_board.FaultBoard(session, arena, serve=True)
+    token = zs.declare_alive(session, keys.alive(arena, "offboard", "offboard"))
+
+    def attach(tr: Track) -> None:
+        if tr.cmd_pub is None:
+            tr.cmd_pub = LinkedPublisher(zs.command_publisher(session, keys.cmd(arena, tr.vid)))
+            tr.upd_pub = LinkedPublisher(zs.data_publisher(session, keys.update(arena, tr.vid)))
+            apply_faults(tr)
+
+    def apply_faults(tr: Track) -> None:
+        for ch, pub in (("cmd", tr.cmd_pub), ("data", tr.upd_pub)):
+            if pub is not None:
+                reset_link(pub.link)
+                set_link(pub.link, **faults.table.link_state(tr.vid, ch))
+
+    stop = SignalStop()
+    freeze_gc()
+    realtime(priority // 2)  # below the vehicles' 800 Hz loops
+    pacer = Pacer(TICK)
+    n_cmd = n_upd = rejected = 0
+    print(
+        f"arena offboard: mission {spec.kind} on {connect or listen} (arena {arena}, drag "
+        f"feed-forward {spec.feedforward[0]:g} /s, {spec.feedforward[1]:g} /m)",
+        file=log,
+        flush=True,
+    )
+    try:
+        while not stop.flag:
+            now = pacer.tick()
+            k = pacer.k
+            t = now - pacer.t0 + 1.0  # offboard clock (> 0 so t_next_* start due)
+            # ------------------------------------------------------------ inputs
+            if k % 10 == 1:
+                while (s := alive.try_recv()) is not None:
+                    try:
+                        _, vid = keys.parse_alive(s.key_expr, arena)
+                    except ValueError:
+                        continue
+                    if zs.is_put(s):
+                        attach(g.add(vid, t))
+                    else:
+                        g.remove(vid, t)
+                if faults.poll():
+                    for tr in g.by_index:
+                        apply_faults(tr)
+            while (s := tels.try_recv()) is not None:
+                try:
+                    tel = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+                except msg.RejectedMessage:
+                    rejected += 1
+                    continue
+                known = g.tracks.get(tel.id)
+                if known is None or known.present:  # a new one is discovered by its telemetry
+                    attach(g.heard(tel.id, tel.phase, tel.reason, t))
+            n = 0
+            tracks = g.tracks
+            while n < FRAMES_PER_TICK - 256 and (s := poses.try_recv()) is not None:
+                try:
+                    pb = msg.decode(s.payload.to_bytes(), msg.MocapBatch)
+                except msg.RejectedMessage:
+                    rejected += 1
+                    continue
+                t_caps = msg.capture_times(pb)  # when each row's truth was valid
+                for j, vid in enumerate(pb.ids):
+                    tr = tracks.get(vid)
+                    if tr is None or not tr.present:
+                        continue
+                    f = frames[n]
+                    f[0] = tr.index
+                    f[1] = t_caps[j]
+                    f[2:9] = pb.rows[j]
+                    n += 1
+                    if n >= FRAMES_PER_TICK:
+                        break
+            # ------------------------------------------------------------ step and outputs
+            if n:  # frames in -> state updates out (10 Hz each)
+                g.ingest(frames, n, t, upd, due)
+                for j in np.flatnonzero(due[:n]):
+                    tr = g.by_index[int(frames[j, 0])]
+                    if tr.upd_pub is not None:
+                        u = update_message(int(g.ob["upd_seq"][tr.index]), upd[j].tolist())
+                        tr.upd_pub.put(msg.encode(u), now)
+                        n_upd += 1
+            if k % STAGES_EVERY == 1:
+                g.update_stages(t)
+            for tr, c in g.step_commands(t):
+                if tr.cmd_pub is not None:
+                    cm = command_message(int(g.ob["cmd_seq"][tr.index]), c)
+                    tr.cmd_pub.put(msg.encode(cm), now)
+                    n_cmd += 1
+            for tr in g.by_index:  # delayed (degraded-link) messages that are due
+                if tr.cmd_pub is not None:
+                    tr.cmd_pub.pump(now)
+                    tr.upd_pub.pump(now)
+            if duration and t - 1.0 >= duration:
+                break
+    finally:
+        stop.restore()
+        undeclare_quietly(token)
+        faults.close()
+        session.close()
+        print(
+            f"arena offboard: stopped, {n_cmd} commands, {n_upd} updates, {rejected} rejected",
+            file=log,
+            flush=True,
+        )
+    return 0
