@@ -12,7 +12,7 @@ rate (target >= 20 Hz), its per-frame work, the samples it drains per second and
     .venv/bin/python bench/bench_dashboard.py [--vehicles 50] [--tel-hz 30] [--truth-hz 200]
                                               [--seconds 10] [--no-browser]
 
-Live (``--live``): the issue asks for the dashboard "without slowing the fleet", which only the
+Live (``--live``): the dashboard must not slow the fleet, which only the
 fleet can tell. The real topology of ``arena up --vehicles 50`` (router, mocap, ground station, the
 vehicles packed as arena up packs them, each a process of its own) flies circles on loopback, and
 the fleet's own health is measured from its telemetry, as bench/bench_fleet.py reads it, in phases:

@@ -1,7 +1,7 @@
 """Batch simulator throughput: plant + firmware + mocap + offboard + links at 800 Hz.
 
 Prints vehicle-steps per second at M = 1, 100 and 10 000 (hover under offboard control, mocap noise
-on, gyro noise on, no recording). Not a test: run it and copy the figures into README.
+on, gyro noise on, no recording). Not a test: run it and copy the figures into docs/performance.md.
 
     .venv/bin/python bench/bench_sim.py [--seconds 2]
 """

@@ -12,6 +12,7 @@ reuses that directory. Not a test: it prints its numbers (docs/performance.md ke
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import signal
@@ -90,15 +91,17 @@ def main() -> int:
     ap.add_argument("--vehicles", type=int, default=6)
     ap.add_argument("--runs", type=int, default=2, help="warm runs after the cold one")
     a = ap.parse_args()
-    print(f"arena up --vehicles {a.vehicles}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}")
+    print(
+        f"arena up --vehicles {a.vehicles}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}"
+    )
     print(f"{'run':<6} {'kernels s':>10} {'URL s':>8} {'HTTP s':>8} {'all offboard s':>15}")
     with tempfile.TemporaryDirectory(prefix="arena-bench-numba-") as cache:
         for k in range(1 + a.runs):
             r = one_run(a.vehicles, cache)
             name = "cold" if k == 0 else "warm"
             print(
-                f"{name:<6} {r.get('kernels', float('nan')):>10.1f} {r.get('url', float('nan')):>8.1f}"
-                f" {r.get('http', float('nan')):>8.1f} {r['offboard']:>15.1f}",
+                f"{name:<6} {r.get('kernels', math.nan):>10.1f} {r.get('url', math.nan):>8.1f}"
+                f" {r.get('http', math.nan):>8.1f} {r['offboard']:>15.1f}",
                 flush=True,
             )
     return 0

@@ -9,7 +9,7 @@ a persistent collective thrust offset (thrust_factor_offset on all four rotors: 
 rotors give more than its firmware believes, the only source of the paper's "slight climb when
 entering from hover" this model has).
 Each row prints the per-case means beside the paper's Sec. V-C figures and the worst relative
-deviation, so README can show how much of the agreement rests on each value.
+deviation, so docs/campaigns.md can show how much of the agreement rests on each value.
 
 ``--seeds S`` then flies the campaign as it is (ten trials per case) under S other seeds and prints,
 per figure, the spread of a ten-trial mean and how often it lands within +-30 % of the paper's: the

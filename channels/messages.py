@@ -2,8 +2,9 @@
 
 The lockstep simulator moves the same fields in arrays; the Zenoh transport carries these Structs
 msgpack-encoded. Every Struct carries ``schema`` so a peer built from another version is refused
-rather than misread (ARCHITECTURE.md, principle 5). Decoding validates types and ranges; values that
-msgspec cannot bound (NaN, inf) are refused by :func:`finite` before anything is applied.
+rather than misread (docs/architecture.md, principle 5). Decoding validates types and ranges;
+values that msgspec cannot bound (NaN, inf) are refused by :func:`finite` before anything is
+applied.
 """
 
 from __future__ import annotations

@@ -294,7 +294,7 @@ class ArenaScene:
             q = np.array((tr.qw, tr.qx, tr.qy, tr.qz))
             nq = float(np.linalg.norm(q))
             return (tr.x, tr.y, tr.z), tuple(q / nq) if nq > 0 else (1.0, 0.0, 0.0, 0.0)
-        return (tm.x, tm.y, tm.z), st.euler_to_quat(tm.phi, tm.theta, tm.psi)
+        return (tm.x, tm.y, tm.z), st.roll_pitch_yaw_to_quat(tm.phi, tm.theta, tm.psi)
 
     def set_ghosts(self, on: bool) -> None:
         self.show_ghosts = bool(on)
@@ -339,7 +339,7 @@ class ArenaScene:
             pos[i], wxyz[i] = self._pose(v)
             if tm is not None:
                 gpos[i] = (tm.x, tm.y, tm.z)
-                gwxyz[i] = st.euler_to_quat(tm.phi, tm.theta, tm.psi)
+                gwxyz[i] = st.roll_pitch_yaw_to_quat(tm.phi, tm.theta, tm.psi)
             else:
                 gpos[i], gwxyz[i] = pos[i], wxyz[i]
             colors[i] = st.phase_color(v.phase)

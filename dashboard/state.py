@@ -1,11 +1,11 @@
 """The dashboard's pure state: what the scene and panels show, with no viser and no Zenoh.
 
-Everything here takes time as an argument (ARCHITECTURE.md principle 3), so it is unit-tested with
-synthetic time (tests/test_dashboard_state.py). The viser shell (dashboard/app.py, scene.py,
-panels.py) only reads it.
+Everything here takes time as an argument (docs/architecture.md, principle 3), so it is
+unit-tested with synthetic time (tests/test_dashboard_state.py). The viser shell
+(dashboard/app.py, scene.py, panels.py) only reads it.
 
-- :data:`PHASE_COLORS`: the supervisor phase (Fig. 4) -> RGB, as the issue asks (blue offboard, red
-  emergency hover, green crash landing, grey idle, black motors off).
+- :data:`PHASE_COLORS`: the supervisor phase (Fig. 4) -> RGB as in the paper's Fig. 5 (blue
+  offboard, red emergency hover, green crash landing, grey idle, black motors off).
 - :class:`Trail`: a ring buffer of the last few seconds of true positions with the phase at each
   sample, turned into phase-colored line segments (the style of the paper's Fig. 5).
 - :class:`PlotBuffer`: per-vehicle time series of speed, roll and pitch, truth vs onboard estimate.
@@ -95,7 +95,9 @@ def quat_to_roll_pitch_yaw(
     return phi, theta, psi
 
 
-def euler_to_quat(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+def roll_pitch_yaw_to_quat(
+    phi: float, theta: float, psi: float
+) -> tuple[float, float, float, float]:
     """Unit quaternion (w, x, y, z) of R3(psi) R2(theta) R1(phi), via vehicle.rotation."""
     return rotation.euler_to_quat(psi, theta, phi)
 

@@ -13,10 +13,7 @@ COPY . /src
 RUN pip install . \
     && mkdir -p "$NUMBA_CACHE_DIR" \
     # compile every live kernel once at build time, so containers start flying at once
-    && python -c "from arena.vehicle_process import warm_up; warm_up(); \
-from arena.ground import warm_up as g; g(); \
-from mocap.service import Subjects, measure_all; f = Subjects(); \
-measure_all(f.ms, f.mp, f.pos, f.quat, f.have, f.out, f.seen)" \
+    && arena compile \
     && chmod -R a+rwX "$NUMBA_CACHE_DIR"
 
 WORKDIR /

@@ -21,9 +21,10 @@ Timing:
   monotonic one with :class:`ClockMap` (the least arrival-minus-truth-time seen lately, the arrival
   taken in the subscriber's callback, not when the frame loop gets round to it). The stamp is then
   late by the truth's quickest delivery (the least of many, a fraction of a millisecond on one
-  host) and steady, where the loop time was 0-8 ms late and jittered with the phase between the
-  two 200 Hz clocks. A truth measured in two frames (its next one not yet arrived) carries the
-  same stamp in both, so the ground station's estimator sees the true time between two poses.
+  host) and steady; the frame loop's own time would be 0-8 ms late and jitter with the phase
+  between the two 200 Hz clocks. A truth measured in two frames (its next one not yet arrived)
+  carries the same stamp in both, so the ground station's estimator sees the true time between
+  two poses.
 """
 
 from __future__ import annotations

@@ -352,11 +352,11 @@ def test_paper_campaign_file_matches_section_v_a():
 
 
 def test_paper_campaign_reproduces_section_v_c():
-    """campaigns/paper_fig5.toml, as README runs it, against the paper's Sec. V-C: every mean
+    """campaigns/paper_fig5.toml, as README's tour runs it, against the paper's Sec. V-C: every mean
     within +-30 % (speed after the 2 s hover from 0, 1, 2 and 4 m/s; from 8 m/s the floor hit
     before the 2 s are up, its speed and the kinetic energy lost), and the overshoot: the final
     velocity points opposite the initial one in every moving trial. One error model for all
-    cases. (The paper's slight climb from hover is not reproduced: README says why.)"""
+    cases. (The paper's slight climb from hover is not reproduced: docs/campaigns.md says why.)"""
     from arena.campaign.compare import PAPER_FLOOR, PAPER_SPEED_AFTER_HOVER
 
     c = msgspec.structs.replace(spec.load(CAMPAIGNS / "paper_fig5.toml"), ideal_too=False)

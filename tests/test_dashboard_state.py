@@ -122,7 +122,7 @@ def test_quaternion_euler_round_trip_matches_the_paper_convention():
     from vehicle.rotation import euler_to_quat as fw_euler_to_quat
 
     for phi, theta, psi in [(0.1, -0.2, 0.3), (-0.5, 0.4, 2.5), (0.0, 0.0, -3.0)]:
-        q = st.euler_to_quat(phi, theta, psi)
+        q = st.roll_pitch_yaw_to_quat(phi, theta, psi)
         assert np.allclose(q, fw_euler_to_quat(psi, theta, phi))
         assert np.allclose(st.quat_to_roll_pitch_yaw(*q), (phi, theta, psi))
 

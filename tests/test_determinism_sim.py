@@ -1,6 +1,6 @@
-"""The lockstep simulator is deterministic (ARCHITECTURE.md, principles 1-3): the same seeds give
-the same bytes, other seeds give other bytes, and a vehicle's run does not depend on which other
-vehicles share its batch, on the number of threads, or on running in chunks.
+"""The lockstep simulator is deterministic (docs/architecture.md, principles 1-3): the same seeds
+give the same bytes, other seeds give other bytes, and a vehicle's run does not depend on which
+other vehicles share its batch, on the number of threads, or on running in chunks.
 
 Every comparison here is exact (bytes): the recording array as a whole, the records field by
 field (their dtypes are aligned, and numpy does not promise to copy the padding).

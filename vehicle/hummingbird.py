@@ -5,7 +5,8 @@ education and research", 2023, file rotorpy/vehicles/hummingbird_params.py (AscT
 identified values).
 [AscTec] AscTec Hummingbird specification: 8" propellers, ~0.5 kg take-off mass, thrust-to-weight
 around 3-4.
-[Paper] Mueller & D'Andrea 2012, this repository's ../shared/reference/.
+[Paper] M. W. Mueller and R. D'Andrea, "Critical subsystem failure mitigation in an indoor UAV
+testbed", 2012.
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ ROTOR_DRAG = 4 * 1.19e-4 * ROTOR_SPEED_HOVER / MASS  # 1/s
 # body away from its airspeed, with the lever HUB_HEIGHT: the rotor plane above the centre of
 # mass. No identified value is published for the Hummingbird (RotorPy sets k_flap = 0); 5 cm is
 # our estimate from its layout (propellers on top of the motors at the arm tips, the battery
-# slung under the centre plate), uncertain by about +-2 cm. bench/fig5_sensitivity.py and README
-# show what 0, 3, 5 and 7 cm do to Fig. 5.
+# slung under the centre plate), uncertain by about +-2 cm. bench/fig5_sensitivity.py and
+# docs/campaigns.md show what 0, 3, 5 and 7 cm do to Fig. 5.
 HUB_HEIGHT = 0.05  # m
 # Parasitic (frame) drag, quadratic: c_D / m [RotorPy c_Dx, c_Dz].
 FRAME_DRAG_XY = 0.5e-2 / MASS  # 1/m

@@ -1,4 +1,4 @@
-"""Per-vehicle records with a leading vehicle axis (ARCHITECTURE.md, principle 2).
+"""Per-vehicle records with a leading vehicle axis (docs/architecture.md, principle 2).
 
 Each model's state and parameters are a numpy structured dtype; an array of shape (M,) holds M
 vehicles and a compiled kernel works on one row (a record) at a time. One layout serves the lockstep

@@ -49,7 +49,7 @@ OUTCOMES = {
     "no_fault": "the fault never started (or the case has none)",
 }
 
-# (name, unit, one-line meaning): the CSV header in order, and the README's column list
+# (name, unit, one-line meaning): the CSV header in order, and the column list of docs/campaigns.md
 COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("case", "", "case name from the campaign file"),
     ("variant", "", "model = the campaign's [vehicle]; ideal = the paper's ideal vehicle"),
