@@ -22,7 +22,7 @@ kill           vehicle id   power cut (vehicle process): it falls, no telemetry,
 
 The names are the same in campaign files, the simulator, the wire and the dashboard; the command
 line spells them with dashes (``mocap-outage``, ``command-loss``): :func:`cli_name` and
-:func:`from_cli` are the one mapping. The simulator models the first five (:data:`SIM_KINDS`).
+:func:`from_cli` are the one mapping. The simulator models four of them (:data:`SIM_KINDS`).
 
 How the events travel over Zenoh is :mod:`channels.fault_board`.
 """
