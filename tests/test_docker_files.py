@@ -1,9 +1,8 @@
 """docker/Dockerfile and the compose files, checked without a Docker engine.
 
-The compose files are parsed with PyYAML when it is installed, else with the tiny block-YAML reader
-below (mappings, ``- `` lists, flow lists of quoted strings, scalars: the subset they are written
-in). Every service command that runs `arena` must parse as a real `arena` subcommand, after the
-``${VAR...}`` interpolation compose applies (:func:`interpolate`).
+The compose files are parsed with PyYAML (``yaml.safe_load``). Every service command that runs
+`arena` must parse as a real `arena` subcommand, after the ``${VAR...}`` interpolation compose
+applies (:func:`interpolate`).
 
 - compose.yaml: the ground station and a scalable vehicle service;
 - compose.zenohd.yaml: override, the stock eclipse/zenoh router in place of ours;
@@ -13,11 +12,11 @@ in). Every service command that runs `arena` must parse as a real `arena` subcom
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
 import pytest
+import yaml
 
 from arena.cli import build_parser
 
@@ -36,63 +35,10 @@ ZENOHD_FLAGS = {
 }  # fmt: skip
 
 
-def _scalar(text: str):
-    text = text.strip()
-    if not text:
-        return None
-    if text.startswith("[") and text.endswith("]"):
-        return json.loads(text)  # flow lists are written as JSON arrays of strings
-    if text.startswith("{") and text.endswith("}"):
-        return json.loads(text)
-    if text[0] in "\"'" and text[-1] == text[0]:
-        return text[1:-1]
-    if re.fullmatch(r"-?\d+", text):
-        return int(text)
-    if text in ("true", "false"):
-        return text == "true"
-    return text
-
-
-def tiny_yaml(src: str):
-    """Parse the block-YAML subset (no anchors, no multi-line scalars)."""
-    lines = []
-    for raw in src.splitlines():
-        line = raw.split(" #")[0].rstrip() if not raw.lstrip().startswith("#") else ""
-        if line.strip():
-            lines.append((len(line) - len(line.lstrip()), line.strip()))
-
-    def block(i: int, indent: int):
-        if i < len(lines) and lines[i][1].startswith("- "):
-            out = []
-            while i < len(lines) and lines[i][0] == indent and lines[i][1].startswith("- "):
-                out.append(_scalar(lines[i][1][2:]))
-                i += 1
-            return out, i
-        out = {}
-        while i < len(lines) and lines[i][0] == indent:
-            key, _, rest = lines[i][1].partition(":")
-            assert key and not key.startswith("- "), f"unsupported YAML: {lines[i][1]!r}"
-            i += 1
-            if rest.strip():
-                out[key.strip()] = _scalar(rest)
-            elif i < len(lines) and lines[i][0] > indent:
-                out[key.strip()], i = block(i, lines[i][0])
-            else:
-                out[key.strip()] = None
-        return out, i
-
-    doc, i = block(0, 0)
-    assert i == len(lines), f"unparsed YAML from line {lines[i]!r}"
-    return doc
-
-
 def load_compose(path: Path = COMPOSE) -> dict:
-    text = path.read_text()
-    try:
-        import yaml
-    except ImportError:
-        return tiny_yaml(text)
-    return yaml.safe_load(text)
+    doc = yaml.safe_load(path.read_text())
+    assert isinstance(doc, dict), f"{path.name}: not a YAML mapping"
+    return doc
 
 
 _VAR = re.compile(r"\$\{(\w+)(?:(:?[-?])([^}]*))?\}")
@@ -132,11 +78,6 @@ def arena_args(name: str, cmd: list[str], env: dict[str, str] | None = None):
 
 def builders(services: dict) -> list[str]:
     return [n for n, svc in services.items() if "build" in svc]
-
-
-def test_tiny_yaml_reader():
-    doc = tiny_yaml('a:\n  b: ["x", "y"]\n  c:\n    - 1\n    - "two"\n  d: plain # note\n')
-    assert doc == {"a": {"b": ["x", "y"], "c": [1, "two"], "d": "plain"}}
 
 
 def test_interpolate_like_compose():
