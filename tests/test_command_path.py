@@ -2,7 +2,8 @@
 latencies reported in telemetry.
 
 A real router and one `arena vehicle` process on a loopback port of their own; the test sends the
-commands itself.
+commands itself (marked ``live``). The ground station's command schedule, without processes, is
+fast.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ def _send(pub, seq: int) -> None:
     )
 
 
+@pytest.mark.live
 def test_one_command_accepted_then_used_both_latencies_reported(vehicle) -> None:
     """One command, nothing after it: telemetry then reports that command's two latencies, and
     being stamped on one clock, accepted (on arrival) can come no later than used (the end of
@@ -67,6 +69,7 @@ def test_one_command_accepted_then_used_both_latencies_reported(vehicle) -> None
     assert a.alive("v01"), a.log("v01")
 
 
+@pytest.mark.live
 def test_garbage_on_the_command_key_is_counted_in_the_callback(vehicle) -> None:
     a = vehicle
     pub = a.session.declare_publisher(keys.cmd(ARENA, "v01"))

@@ -49,9 +49,12 @@ import time
 from collections import deque
 from pathlib import Path
 
+import pytest
 from playwright import sync_api as playwright_api
 
 from tests.live_helpers import LiveArena, free_port
+
+pytestmark = [pytest.mark.browser, pytest.mark.live]  # Chromium, and the live fleet it shows
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"
@@ -138,7 +141,7 @@ class Watcher:
             if time.monotonic() > deadline:
                 seen = {k: (v.phase, v.reason, round(v.z, 2)) for k, v in self.tel.items()}
                 raise AssertionError(f"timed out after {timeout} s: {what}; telemetry {seen}")
-            time.sleep(0.01)
+            time.sleep(0.01)  # the polling interval
 
     def to_monotonic(self, vid: str, t_vehicle: float) -> float:
         """CLOCK_MONOTONIC of the vehicle-clock time ``t_vehicle``: the vehicle's clock offset is

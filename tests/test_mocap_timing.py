@@ -4,6 +4,7 @@ stamp means.
 A real router and a real mocap process on a loopback port of their own; the test itself plays the
 vehicle process, publishing TruthBatch messages it controls, so each frame can be traced back to
 the truth it measured (by the truth's position) and nothing depends on how fast this host is.
+Those tests are marked ``live``; the clock map and the batch schema, without processes, are fast.
 """
 
 from __future__ import annotations
@@ -108,7 +109,7 @@ def _next_frame(sub, timeout: float = 10.0) -> tuple[float, msg.MocapBatch]:
         s = sub.try_recv()
         if s is not None:
             return time.monotonic(), msg.decode(s.payload.to_bytes(), msg.MocapBatch)
-        time.sleep(0.0005)
+        time.sleep(0.0005)  # the polling interval: a frame's receipt time is known to ~0.5 ms
     raise AssertionError(f"no mocap frame within {timeout} s")
 
 
@@ -134,6 +135,7 @@ def _wait_marker(sub, marker: float, what: str) -> tuple[msg.MocapBatch, int]:
     raise AssertionError(f"the mocap service never measured the truth after {what}")
 
 
+@pytest.mark.live
 def test_occlusion_takes_effect_at_the_next_frame(mocap) -> None:
     """A fault event that reached the service before a frame is honoured in that frame.
 
@@ -171,6 +173,7 @@ def test_occlusion_takes_effect_at_the_next_frame(mocap) -> None:
     assert a.alive("mocap"), a.log("mocap")
 
 
+@pytest.mark.live
 def test_pose_stamps_are_the_times_their_truths_were_valid(mocap) -> None:
     """Each pose carries the time its truth was valid (on the service's clock), not the frame's.
 
@@ -192,9 +195,11 @@ def test_pose_stamps_are_the_times_their_truths_were_valid(mocap) -> None:
     frames: list[tuple[float, msg.MocapBatch]] = []
     for _ in range(2000):  # until the service is up: truths at x = 0 (not counted below)
         pub.put(_batch(0, time.monotonic() + offset, 0.0))
-        time.sleep(0.005)
+        time.sleep(0.005)  # the fake vehicle's pace, 200 Hz, while it waits for the first frame
         if sub.try_recv() is not None:
             break
+    else:
+        raise AssertionError(f"no mocap frame in 10 s of truths\n{a.log('mocap')}")
     t_next = time.monotonic()
     for j in range(1, 151):
         now = time.monotonic()
@@ -204,7 +209,7 @@ def test_pose_stamps_are_the_times_their_truths_were_valid(mocap) -> None:
         while time.monotonic() < t_next:  # collect frames (receipt time to ~0.5 ms) meanwhile
             s = sub.try_recv()
             if s is None:
-                time.sleep(0.0005)
+                time.sleep(0.0005)  # the fake vehicle's 12 ms pace, polling for frames meanwhile
                 continue
             frames.append((time.monotonic(), msg.decode(s.payload.to_bytes(), msg.MocapBatch)))
     pub.undeclare()
@@ -289,6 +294,7 @@ def test_batch_capture_times_are_validated_and_optional() -> None:
     [((), 1e-4), (("--model", "mocap_pos_noise=0.01", "--model", "mocap_att_noise_deg=0"), 0.01)],
     ids=["default", "model"],
 )
+@pytest.mark.live
 def test_mocap_measures_with_the_model_noise(tmp_path, model, sigma) -> None:
     """`arena mocap --model` measures with the error model's noise, as the simulator takes it from
     a campaign's [vehicle] (what `arena up --model` and live campaigns pass it); without a model,

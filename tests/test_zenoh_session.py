@@ -3,7 +3,8 @@ router restart, and the key schema.
 
 Every test gets its own router (``run_router`` in a thread) on a free port, multicast scouting off,
 and every session it opens is closed at teardown. Waits are bounded by generous deadlines so a
-broken build fails instead of hanging; nothing asserts on latency.
+broken build fails instead of hanging; nothing asserts on latency. These take a moment each and are
+fast; the one that starts two `arena router` processes is marked ``live``.
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ def recv(sub, deadline: float = DEADLINE) -> zenoh.Sample:
     while (s := sub.try_recv()) is None:
         if time.monotonic() > end:
             raise AssertionError(f"no sample on {sub.key_expr} within {deadline} s")
-        time.sleep(0.0005)
+        time.sleep(0.0005)  # the polling interval
     return s
 
 
@@ -93,7 +94,7 @@ def recv_until(sub, pred: Callable[[zenoh.Sample], bool], deadline: float = DEAD
     while time.monotonic() < end:
         s = sub.try_recv()
         if s is None:
-            time.sleep(0.001)
+            time.sleep(0.001)  # the polling interval
             continue
         seen.append(s)
         if pred(s):
@@ -199,7 +200,7 @@ def wait_alive(session: zenoh.Session, key: str, present: bool) -> None:
     while time.monotonic() < end:
         if (key in zs.alive_keys(session, keys.alive("fma", "*", "*"))) == present:
             return
-        time.sleep(0.01)
+        time.sleep(0.01)  # the polling interval
     raise AssertionError(f"{key} {'never appeared' if present else 'never went away'}")
 
 
@@ -262,7 +263,7 @@ CHILD = textwrap.dedent(
     s = zs.open_session("client", connect=[sys.argv[1]])
     token = zs.declare_alive(s, sys.argv[2])
     print("ready", flush=True)
-    time.sleep(600)
+    time.sleep(600)  # hold the token until the test kills this process
     """
 )
 
@@ -358,13 +359,14 @@ def _delivered(pub_session: zenoh.Session, sub_session: zenoh.Session, key: str)
         pub.put(messages.encode(command(n)))
         got = sub.try_recv()
         if got is None:
-            time.sleep(0.05)
+            time.sleep(0.05)  # a put every 50 ms until the routes are in place
             got = sub.try_recv()
         if got is not None:
             return got.payload.to_bytes()
     raise AssertionError(f"{key}: nothing crossed between the two routers in {DEADLINE} s")
 
 
+@pytest.mark.live
 def test_arena_router_connect_links_two_routers(tmp_path) -> None:
     """`arena router --connect EP`: a client of one router and a client of the other hear each
     other, both ways. The linking router starts first, before the one it links to exists: it
@@ -436,7 +438,7 @@ def test_client_reconnects_after_router_restart(router) -> None:
         got = None
         while got is None and time.monotonic() < end:
             pub.put(b"after")
-            time.sleep(0.02)
+            time.sleep(0.02)  # a put every 20 ms until both clients are back
             got = sub.try_recv()
         assert got is not None, "clients never reconnected to the restarted router"
         assert got.payload.to_bytes() == b"after"
