@@ -1,5 +1,12 @@
 """Helpers for tests against the live fleet: real `arena` processes around a real router on
-loopback, a free port per test, every process group killed at the end whatever happens."""
+loopback, a free port per test, every process group killed at the end whatever happens.
+
+Waiting. A live test never sleeps for a fixed time to let something happen: it polls the condition
+it needs with a deadline (:func:`wait_for`, :meth:`LiveArena.wait`). A stretch of flight the test
+needs (a settled hover, a lap, a window in which nothing may happen) is measured on the vehicles'
+own clocks, the ``t`` of their telemetry (:meth:`LiveArena.run_on`, :meth:`LiveArena.holds`), so a
+loaded host makes the test wait longer, never see less flight. The deadlines only bound a hang.
+"""
 
 from __future__ import annotations
 
@@ -19,6 +26,21 @@ from channels import messages as msg
 from channels import session as zs
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def wait_for(predicate, timeout: float, what: str, poll: float = 0.02, details=None):
+    """Poll ``predicate()`` until it returns a true value, and return that value. After
+    ``timeout`` seconds, fail with an AssertionError naming ``what`` it waited for, followed by
+    ``details()`` when given (logs, the state seen)."""
+    end = time.monotonic() + timeout
+    while True:
+        got = predicate()
+        if got:
+            return got
+        if time.monotonic() > end:
+            extra = "" if details is None else "\n" + str(details())
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}{extra}")
+        time.sleep(poll)  # the polling interval, not a wait for anything
 
 
 def free_port() -> int:
@@ -159,20 +181,50 @@ class LiveArena:
                 continue
             self.truth.setdefault(vid, []).append(tr)
 
+    def seen(self) -> str:
+        """What the test has seen so far (for failure messages): phases and heights, the logs."""
+        tel = {k: (v.phase, v.reason, round(v.z, 2)) for k, v in self.tel.items()}
+        return f"telemetry: {tel}\n{self.logs()}"
+
     def wait(self, pred, timeout: float, what: str = "condition", poll: float = 0.05) -> float:
         """Wait until pred() (after pumping) is true; the time it took. Fails with the logs."""
         t0 = time.monotonic()
-        while True:
+
+        def pumped():
             self.pump()
-            if pred():
-                return time.monotonic() - t0
-            if time.monotonic() - t0 > timeout:
-                seen = {k: (v.phase, v.reason, round(v.z, 2)) for k, v in self.tel.items()}
-                raise AssertionError(
-                    f"timed out after {timeout} s waiting for {what}\ntelemetry: {seen}\n"
-                    + self.logs()
-                )
-            time.sleep(poll)
+            return pred()
+
+        wait_for(pumped, timeout, what, poll=poll, details=self.seen)
+        return time.monotonic() - t0
+
+    def run_on(self, ids, seconds: float, what: str = "", timeout: float | None = None) -> None:
+        """Wait until every vehicle of ``ids`` has run ``seconds`` further on its own clock (the
+        ``t`` of its telemetry) than at the call: flight that really happened, however slowly
+        this host runs. Fails (with the logs) if one stops reporting."""
+        self.pump()
+        start = {v: self.tel[v].t for v in ids}
+        self.wait(
+            lambda: all(self.tel[v].t >= start[v] + seconds for v in ids),
+            30.0 + 3.0 * seconds if timeout is None else timeout,
+            what or f"{seconds} s more of {list(ids)} on their own clocks",
+        )
+
+    def holds(self, pred, ids, seconds: float, what: str, timeout: float | None = None) -> None:
+        """Check pred() (after pumping) at every poll while every vehicle of ``ids`` runs
+        ``seconds`` further on its own clock; fail as soon as it is false."""
+
+        def check() -> bool:
+            assert pred(), f"no longer true: {what}\n{self.seen()}"
+            return True
+
+        self.pump()
+        check()
+        start = {v: self.tel[v].t for v in ids}
+        self.wait(
+            lambda: check() and all(self.tel[v].t >= start[v] + seconds for v in ids),
+            30.0 + 3.0 * seconds if timeout is None else timeout,
+            f"{seconds} s of {list(ids)} on their own clocks while: {what}",
+        )
 
     def clock(self, vid: str) -> float:
         """The vehicle's own clock at its latest telemetry."""

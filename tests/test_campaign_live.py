@@ -2,7 +2,8 @@
 
 One end-to-end run with real processes on loopback (router, mocap service, one vehicle process
 hosting 6 vehicles, the ground station in the campaign process), ~25 s (more if the host is so
-loaded that a trial must be flown again), and one interrupted run; the rest is fast.
+loaded that a trial must be flown again), one interrupted run and one with no router to find:
+those are marked ``live``. The rest is fast.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import pytest
 
 from arena import cli
 from arena.campaign import live, metrics, runner, spec
+from tests.live_helpers import wait_for
 from vehicle.firmware import transitions
 
 ARENA = [sys.executable, "-c", "import sys; from arena.cli import main; sys.exit(main())"]
@@ -126,6 +128,7 @@ def test_bad_backend_and_connect_exit_2_with_one_line(tmp_path, capsys):
     )
 
 
+@pytest.mark.live
 def test_connect_to_no_router_exits_2_with_one_line(tmp_path):
     import socket
 
@@ -153,6 +156,7 @@ def _gone(pid: int) -> bool:
     return False
 
 
+@pytest.mark.live
 def test_live_campaign_end_to_end_agrees_with_the_simulator(tmp_path, capsys, monkeypatch):
     f = tmp_path / "tiny.toml"
     f.write_text(TINY)
@@ -222,9 +226,9 @@ def _children(pid: int) -> set[int]:
     return out
 
 
+@pytest.mark.live
 def test_ctrl_c_stops_every_process(tmp_path):
     import signal
-    import time
 
     p = subprocess.Popen(
         [*ARENA, "campaign", "run", "campaigns/live_smoke.toml", "--out", str(tmp_path / "o"),
@@ -232,13 +236,26 @@ def test_ctrl_c_stops_every_process(tmp_path):
         stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     kids: set[int] = set()
-    end = time.monotonic() + 30.0
-    while len(kids) < 3 and time.monotonic() < end:  # router, mocap, vehicles
-        kids |= _children(p.pid)
-        time.sleep(0.2)
-    assert len(kids) >= 3, kids
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=30)
-    assert p.returncode == 130, err
-    assert all(_gone(k) for k in kids), kids
-    assert not (tmp_path / "o" / "trials.csv").exists()
+
+    def started() -> bool:
+        assert p.poll() is None, f"the campaign exited {p.returncode}: {p.stderr.read()}"
+        kids.update(_children(p.pid))
+        return len(kids) >= 3  # router, mocap, vehicles
+
+    try:
+        wait_for(started, 30.0, "the campaign's router, mocap and vehicles", 0.1, lambda: kids)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+        assert p.returncode == 130, err
+        assert all(_gone(k) for k in kids), kids
+        assert not (tmp_path / "o" / "trials.csv").exists()
+    finally:  # a failed test leaves nothing running either
+        if p.poll() is None:
+            kids.update(_children(p.pid))
+            p.kill()
+            p.communicate(timeout=30)
+        for k in kids:
+            try:
+                os.killpg(k, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass

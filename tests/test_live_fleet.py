@@ -1,4 +1,5 @@
-"""The live fleet: real `arena` processes and a real router on loopback, one free port per test.
+"""The live fleet: real `arena` processes and a real router on loopback, one free port per test
+(marked ``live``), and the pieces they are made of, without processes (fast).
 
 No wall-clock performance thresholds: the timeouts below only bound how long we wait.
 """
@@ -15,12 +16,12 @@ import pytest
 
 from arena.launcher import ARENA
 from channels import fault_board
-from tests.live_helpers import ROOT, LiveArena, impact_speed
+from tests.live_helpers import ROOT, LiveArena, impact_speed, wait_for
 
 TAKEOFF = 60.0  # s allowed for start-up (compile/cache load), 2 s calibration and the climb
 
 
-@pytest.fixture(scope="module", autouse=True)
+@pytest.fixture(scope="module")
 def compiled():
     """Compile (or load) every live kernel once, before processes race to do it."""
     from arena import ground, vehicle_process
@@ -33,7 +34,7 @@ def compiled():
 
 
 @pytest.fixture
-def arena(tmp_path):
+def arena(tmp_path, compiled):
     a = LiveArena(tmp_path)
     try:
         yield a
@@ -47,11 +48,11 @@ def _fly(arena: LiveArena, n: int, mission: str = "hover", **kw) -> list[str]:
     return ids
 
 
+@pytest.mark.live
 def test_fleet_takes_off_and_flies_circles(arena):
     ids = _fly(arena, 3, "circle", per_process=2)  # v01 + v02 share a process, v03 alone
-    # they keep moving under offboard control: truth speed near the mission's 1 m/s
-    time.sleep(3.0)
-    arena.pump()
+    # they keep moving under offboard control: truth speed near the mission's 1 m/s, 3 s on
+    arena.run_on(ids, 3.0, "3 s of the circle mission")
     for vid in ids:
         tail = arena.truth[vid][-100:]
         v = sum(math.hypot(s.vx, s.vy) for s in tail) / len(tail)
@@ -73,9 +74,10 @@ def test_fleet_takes_off_and_flies_circles(arena):
         assert arena.alive(name), arena.log(name)
 
 
+@pytest.mark.live
 def test_mocap_kill9_every_vehicle_emergency_lands_idle(arena):
     ids = _fly(arena, 3, "hover")
-    time.sleep(1.0)
+    arena.run_on(ids, 1.0, "1 s of hover before the kill")
     arena.kill("mocap", signal.SIGKILL)
     t_kill = time.monotonic()
     arena.wait(
@@ -95,8 +97,12 @@ def test_mocap_kill9_every_vehicle_emergency_lands_idle(arena):
         "every vehicle idle after the crash landing",
     )
     assert time.monotonic() - t_kill > 2.0  # 2 s of emergency hover came first
-    time.sleep(0.3)
-    arena.pump()
+    idle_at = {v: max(tr.t for tr in arena.tel[v].transitions if tr.dst == "idle") for v in ids}
+    arena.wait(
+        lambda: all(arena.truth[v] and arena.truth[v][-1].t > idle_at[v] for v in ids),
+        10.0,
+        "truth of every vehicle from after its idle transition",
+    )
     for v in ids:
         dsts = [tr.dst for tr in arena.tel[v].transitions]
         assert dsts[-3:] == ["emergency_hover", "crash_landing", "idle"], (v, dsts)
@@ -111,32 +117,27 @@ def test_mocap_kill9_every_vehicle_emergency_lands_idle(arena):
     arena.wait(lambda: arena.all_flying(ids), TAKEOFF, "fleet flying again")
 
 
+@pytest.mark.live
 def test_killed_vehicle_leaves_status_others_fly_on(arena):
     from arena.commands import fleet_status
 
+    def without(vid: str) -> tuple[list[str]] | None:
+        """(the ids `arena status` lists,) once vid is not among them."""
+        ids = [r["id"] for r in fleet_status(arena.session, arena.arena, listen_s=0.0)]
+        return None if vid in ids else (ids,)
+
     _fly(arena, 3, "hover")
     arena.kill("v02", signal.SIGKILL)
-    t0 = time.monotonic()
-    while True:
-        rows = fleet_status(arena.session, arena.arena, listen_s=0.0)
-        if "v02" not in [r["id"] for r in rows]:
-            break
-        assert time.monotonic() - t0 < 1.0, "v02 still listed 1 s after kill -9"
-        time.sleep(0.02)
-    assert sorted(r["id"] for r in rows) == ["v01", "v03"]
+    (rows,) = wait_for(
+        lambda: without("v02"), 1.0, "v02 gone from `arena status` within 1 s of kill -9"
+    )
+    assert sorted(rows) == ["v01", "v03"]
     # the fault API's kill does the same from inside the vehicle process
     from channels import fault_board
 
     fault_board.inject(arena.session, arena.arena, "kill", "v03", source="test")
-    t0 = time.monotonic()
-    while "v03" in [r["id"] for r in fleet_status(arena.session, arena.arena, listen_s=0.0)]:
-        assert time.monotonic() - t0 < 2.0, "v03 still listed 2 s after the kill fault"
-        time.sleep(0.02)
-    t_end = time.monotonic() + 2.0
-    while time.monotonic() < t_end:
-        arena.pump()
-        assert arena.phases(["v01"]) == {"v01": "offboard"}
-        time.sleep(0.1)
+    wait_for(lambda: without("v03"), 2.0, "v03 gone within 2 s of the kill fault")
+    arena.holds(lambda: arena.phases(["v01"]) == {"v01": "offboard"}, ["v01"], 2.0, "v01 flies on")
 
 
 BAD = [
@@ -192,18 +193,21 @@ BAD_UPDATES = [
 ]
 
 
+@pytest.mark.live
 def test_bad_payloads_rejected_counted_nothing_crashes(arena):
     from channels import keys
     from channels import messages as msg
 
     ids = _fly(arena, 2, "hover")
     before = {v: arena.tel[v] for v in ids}
-    for payload in BAD:
-        arena.put(keys.cmd(arena.arena, "v01"), payload)
-        time.sleep(0.01)
-    for payload in BAD_UPDATES:
-        arena.put(keys.update(arena.arena, "v01"), payload)
-        time.sleep(0.01)
+    puts = [(keys.cmd, p) for p in BAD] + [(keys.update, p) for p in BAD_UPDATES]
+    for i, (key, payload) in enumerate(puts):  # one at a time: each is counted as it arrives
+        arena.put(key(arena.arena, "v01"), payload)
+        arena.wait(
+            lambda i=i: arena.tel["v01"].rejected_decode - before["v01"].rejected_decode >= i + 1,
+            5.0,
+            f"bad payload {i} ({payload[:24]!r} on {key.__name__}) counted in telemetry",
+        )
     # a well-formed command with an old sequence number is ignored and counted as stale
     arena.put(
         keys.cmd(arena.arena, "v01"),
@@ -222,8 +226,7 @@ def test_bad_payloads_rejected_counted_nothing_crashes(arena):
     arena.put(keys.mocap(arena.arena, "v02"), b"not a pose")
     arena.put(keys.telemetry(arena.arena, "v02"), b"not telemetry")
     arena.put(keys.truth(arena.arena, "v02"), b"\x93\x01\x02")
-    time.sleep(1.0)
-    arena.pump()
+    arena.run_on(ids, 1.0, "1 s of flight after the garbage")
     t = arena.tel["v01"]
     assert t.rejected_decode - before["v01"].rejected_decode == n_bad
     assert t.stale_cmd - before["v01"].stale_cmd == 1
@@ -234,6 +237,7 @@ def test_bad_payloads_rejected_counted_nothing_crashes(arena):
         assert arena.alive(name), arena.log(name)
 
 
+@pytest.mark.live
 def test_cmd_cut_fault_emergency_then_clear_back_to_offboard(arena):
 
     ids = _fly(arena, 2, "hover")
@@ -247,9 +251,15 @@ def test_cmd_cut_fault_emergency_then_clear_back_to_offboard(arena):
     # a late joiner sees the fault in the listing
     listed = fault_board.fetch_faults(arena.session, arena.arena, timeout=1.0)
     assert [x.id for x in listed] == [f.id]
-    time.sleep(0.5)
-    assert arena.tel["v01"].phase != "offboard"
-    assert not arena.entered("v02", "emergency_hover", t0["v02"])  # only v01's link is cut
+    arena.holds(  # the fault holds until it is cleared; only v01's link is cut
+        lambda: (
+            arena.tel["v01"].phase != "offboard"
+            and not arena.entered("v02", "emergency_hover", t0["v02"])
+        ),
+        ids,
+        0.5,
+        "v01 kept off offboard control, v02 not in emergency",
+    )
     fault_board.clear(arena.session, arena.arena, fault_id=f.id, source="test")
     arena.wait(
         lambda: arena.entered("v01", "offboard", t0["v01"], "cause_cleared"), 5.0, "v01 back"
@@ -264,6 +274,7 @@ def test_cmd_cut_fault_emergency_then_clear_back_to_offboard(arena):
     arena.wait(lambda: arena.tel["v02"].cmd_latency_ms < 25.0, 5.0, "latency back to normal")
 
 
+@pytest.mark.live
 def test_occlusion_outage_and_mocap_crash_recover(arena):
 
     ids = _fly(arena, 2, "hover")
@@ -290,6 +301,7 @@ def test_occlusion_outage_and_mocap_crash_recover(arena):
     assert arena.alive("mocap")
 
 
+@pytest.mark.live
 def test_data_cut_lands_with_regular_controller(arena):
 
     _fly(arena, 2, "hover")
@@ -315,6 +327,7 @@ def test_data_cut_lands_with_regular_controller(arena):
     assert arena.truth["v02"][-1].z > 0.7  # the other vehicle flew on
 
 
+@pytest.mark.live
 def test_offboard_killed_and_restarted_takes_the_fleet_back(arena):
     ids = _fly(arena, 2, "hover")
     t0 = {v: arena.clock(v) for v in ids}
@@ -332,10 +345,12 @@ def test_offboard_killed_and_restarted_takes_the_fleet_back(arena):
     )
 
 
+@pytest.mark.live
 def test_router_killed_fail_safe_then_resume(arena):
     ids = _fly(arena, 2, "hover")
     arena.kill("router", signal.SIGKILL)
-    # nobody can hear the vehicles now; restart the router on the same port
+    # nobody can hear the vehicles now; restart the router on the same port. The sleep is the
+    # outage under test: six times the vehicles' 50 ms command timeout
     time.sleep(0.3)
     arena.start_router()
     arena.wait(
@@ -509,7 +524,18 @@ def _pids_mentioning(text: str) -> list[int]:
     return pids
 
 
-def test_arena_up_supervises_and_stops_everything(tmp_path):
+def _listening(port: int) -> bool:
+    import socket
+
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+@pytest.mark.live
+def test_arena_up_supervises_and_stops_everything(tmp_path, compiled):
     import os
 
     a = LiveArena(tmp_path)
@@ -521,17 +547,18 @@ def test_arena_up_supervises_and_stops_everything(tmp_path):
     )  # fmt: skip
     log.close()
     ep = f"127.0.0.1:{a.port}"
+
+    def up_log() -> str:
+        return (tmp_path / "up.log").read_text(errors="replace")
+
+    def started() -> bool:
+        assert up.poll() is None, f"`arena up` exited {up.returncode}\n{up_log()}"
+        # router, mocap, ground station and the two vehicles, and the router accepts
+        return len(_pids_mentioning(ep)) >= 5 and _listening(a.port)
+
     try:
-        deadline = time.monotonic() + 30
-        while not a.session:
-            try:
-                if up.poll() is None and len(_pids_mentioning(ep)) >= 5:
-                    time.sleep(0.5)
-                    a.observe()
-            except Exception:
-                pass
-            assert time.monotonic() < deadline, (tmp_path / "up.log").read_text()
-            time.sleep(0.2)
+        wait_for(started, 30.0, "the children of `arena up`, the router listening", 0.1, up_log)
+        a.observe()
         a.wait(lambda: a.all_flying(["v01", "v02"]), TAKEOFF, "fleet of `arena up` flying")
         # a crashed child is reported, not ignored
         victim = next(
@@ -546,8 +573,12 @@ def test_arena_up_supervises_and_stops_everything(tmp_path):
         a.session = None
         os.kill(up.pid, signal.SIGINT)
         assert up.wait(30) == 0, (tmp_path / "up.log").read_text()
-        time.sleep(0.5)
-        assert _pids_mentioning(ep) == [], "orphans left behind"
+        wait_for(
+            lambda: _pids_mentioning(ep) == [],
+            5.0,
+            "every child of `arena up` gone (no orphans left behind)",
+            details=lambda: _pids_mentioning(ep),
+        )
     finally:
         if up.poll() is None:
             os.killpg(up.pid, signal.SIGKILL)

@@ -1,7 +1,8 @@
 """The live fleet flies a plant error model (`--model`), and a killed vehicle can be powered on.
 
 Real `arena` processes on loopback, a free port per arena, every process group killed at the end
-(tests/live_helpers.LiveArena). The timeouts only bound how long we wait.
+(tests/live_helpers.LiveArena), marked ``live``; the model's parsing and draws without them (fast).
+The timeouts only bound how long we wait.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ VID = "v11"  # its pad (1, 1) leaves room for the circle (centre 1.5 m in -x of 
 
 
 @pytest.fixture
-def arenas(tmp_path):
+def arenas(tmp_path, compiled):  # noqa: F811 (the fixture imported above)
     made: list[LiveArena] = []
 
     def make(name: str) -> LiveArena:
@@ -144,6 +145,7 @@ def _along_track_tilt(samples) -> np.ndarray:
     return np.array(out)
 
 
+@pytest.mark.live
 def test_vehicle_with_a_model_flies_its_drag_trim_an_ideal_one_flies_level(arenas):
     """Two arenas, one vehicle each, the same circle at 2 m/s: the one started with the paper's
     error model (and a ground station feeding its drag forward) leans into its airspeed by the
@@ -163,14 +165,21 @@ def test_vehicle_with_a_model_flies_its_drag_trim_an_ideal_one_flies_level(arena
         runs[name] = a
     for a in runs.values():
         a.wait(lambda a=a: a.all_flying([VID]), TAKEOFF, f"{VID} flying in {a.arena}")
-    time.sleep(6.0)  # the circle's start-up transient (speed 0 -> 2 m/s) dies out
+    # 6 s of the circle, on the vehicle's own clock: the start-up transient (speed 0 -> 2 m/s) dies
+    # out; then the truth of 4 s more, most of a lap (4.7 s)
+    for a in runs.values():
+        a.run_on([VID], 6.0, f"{VID}'s start-up transient in {a.arena}")
     for a in runs.values():
         a.pump()
         a.truth[VID].clear()
-    time.sleep(4.0)  # more than one lap (4.7 s)
+    for a in runs.values():
+        a.wait(
+            lambda a=a: len(a.truth[VID]) > 1 and a.truth[VID][-1].t - a.truth[VID][0].t >= 4.0,
+            30.0,
+            f"4 s of {VID}'s truth in {a.arena}",
+        )
     tilt = {}
     for name, a in runs.items():
-        a.pump()
         tail = a.truth[VID]
         assert len(tail) > 300, (name, len(tail))
         speeds = np.array([math.hypot(s.vx, s.vy) for s in tail])
@@ -184,6 +193,7 @@ def test_vehicle_with_a_model_flies_its_drag_trim_an_ideal_one_flies_level(arena
 # ------------------------------------------------------------------------ kill, then power on
 
 
+@pytest.mark.live
 def test_killed_vehicle_falls_and_powers_on_again_on_the_floor(arenas):
     """A kill cuts the power: the vehicle leaves liveliness and telemetry, and falls. Cleared (v01,
     explicitly) or expired (v02, --for), it powers on where it fell, on the floor below its hover
@@ -194,8 +204,7 @@ def test_killed_vehicle_falls_and_powers_on_again_on_the_floor(arenas):
     a = arenas("kill")
     ids = a.start_fleet(3, "hover")
     a.wait(lambda: a.all_flying(ids), TAKEOFF, f"{ids} flying")
-    time.sleep(1.0)
-    a.pump()
+    a.run_on(ids, 1.0, "1 s of hover before the kill")
     where = {v: (a.truth[v][-1].x, a.truth[v][-1].y) for v in ids}
     f1 = fault_board.inject(a.session, a.arena, "kill", "v01", source="test")
     fault_board.inject(a.session, a.arena, "kill", "v02", 3.0, source="test")
@@ -205,14 +214,20 @@ def test_killed_vehicle_falls_and_powers_on_again_on_the_floor(arenas):
         return {r["id"] for r in fleet_status(a.session, a.arena, listen_s=0.0)}
 
     a.wait(lambda: not {"v01", "v02"} & listed(), 5.0, "v01, v02 gone from liveliness")
-    time.sleep(0.5)
-    a.pump()
+    # what they sent before the kill is delivered while v03 flies 0.5 s on; then, powered off,
+    # they stay silent while v03 flies 1 s more
+    a.run_on(["v03"], 0.5, "v03 flying on while the killed vehicles' last samples arrive")
     n_truth = {v: len(a.truth[v]) for v in ("v01", "v02")}
     n_tel = {v: len(a.tel_history[v]) for v in ("v01", "v02")}
-    time.sleep(1.0)
-    a.pump()
-    for v in ("v01", "v02"):  # powered off: silent
-        assert len(a.truth[v]) == n_truth[v] and len(a.tel_history[v]) == n_tel[v], v
+    a.holds(
+        lambda: all(
+            len(a.truth[v]) == n_truth[v] and len(a.tel_history[v]) == n_tel[v]
+            for v in ("v01", "v02")
+        ),
+        ["v03"],
+        1.0,
+        "v01 and v02 powered off: silent",
+    )
     assert a.alive("v01"), a.log("v01")
     fault_board.clear(a.session, a.arena, fault_id=f1.id, source="test")
     a.wait(lambda: {"v01", "v02"} <= listed(), 10.0, "v01, v02 back in liveliness")

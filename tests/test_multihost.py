@@ -7,7 +7,7 @@ comes back before its crash landing ends, return to offboard control; if not, la
 
 Both ends of the veth carry addresses of the loopback range (127.77.x.y, with route_localnet on),
 so no traffic is ever addressed outside 127.0.0.0/8. Needs root and `ip netns`; skipped, with the
-reason, where they are missing.
+reason, where they are missing. Marked ``netns`` and, as it flies real `arena` processes, ``live``.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from tests.live_helpers import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -41,7 +43,11 @@ def _netns_unavailable() -> str | None:
     return None
 
 
-pytestmark = pytest.mark.skipif((_reason := _netns_unavailable()) is not None, reason=str(_reason))
+pytestmark = [
+    pytest.mark.netns,
+    pytest.mark.live,
+    pytest.mark.skipif((_reason := _netns_unavailable()) is not None, reason=str(_reason)),
+]
 
 # Telemetry probe run inside a namespace: prints one JSON line per telemetry sample it receives,
 # stamped with the probe's CLOCK_MONOTONIC (shared by every namespace of the machine).
@@ -111,16 +117,34 @@ class Hosts:
         self.procs.append(p)
         return p
 
+    def listening(self, ns: str, ip: str, port: int) -> bool:
+        """Does something accept TCP connections on ip:port, seen from inside namespace ns?"""
+        probe = "import socket, sys; socket.create_connection((sys.argv[1], int(sys.argv[2])), 0.5)"
+        r = subprocess.run(
+            ["ip", "netns", "exec", ns, PY, "-c", probe, ip, str(port)],
+            capture_output=True,
+            timeout=10,
+        )
+        return r.returncode == 0
+
+    def log(self, name: str) -> str:
+        try:
+            return (self.tmp / f"{name}.log").read_text(errors="replace")[-4000:]
+        except OSError:
+            return ""
+
     def close(self) -> None:
         for p in self.procs:
             try:
                 os.killpg(p.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
-        for p in self.procs:
-            p.wait(timeout=10)
-        for ns in (self.gs, self.air):
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+        try:
+            for p in self.procs:
+                p.wait(timeout=10)
+        finally:
+            for ns in (self.gs, self.air):
+                subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
 @pytest.fixture
@@ -155,13 +179,10 @@ class Probe:
             return {k: v[-1] for k, v in self.samples.items()}
 
     def wait(self, cond, timeout: float, what: str) -> dict[str, dict]:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            lat = self.latest()
-            if cond(lat):
-                return lat
-            time.sleep(0.05)
-        raise AssertionError(f"timed out waiting for {what}: {self.latest()}")
+        """The latest sample of every vehicle, once cond holds on them."""
+        return wait_for(
+            lambda: (lat := self.latest()) and cond(lat) and lat, timeout, what, 0.05, self.latest
+        )
 
     def to_monotonic(self, vid: str, t_vehicle: float) -> float:
         """Vehicle clock -> CLOCK_MONOTONIC: the smallest (receive - send) offset seen."""
@@ -174,10 +195,20 @@ def _start_fleet(h: Hosts, n: int, port: int) -> Probe:
     gs_ep = f"tcp/{h.ip_gs}:{port}"
     air_ep = f"tcp/127.0.0.1:{port + 1}"
     h.start(h.gs, "router_gs", [*ARENA, "router", "--listen", gs_ep])
-    time.sleep(0.5)
+    wait_for(
+        lambda: h.listening(h.gs, h.ip_gs, port),
+        30.0,
+        "the ground router listening",
+        details=lambda: h.log("router_gs"),
+    )
     # one router per host, linked as a user would link them (arena router --connect)
     h.start(h.air, "router_air", [*ARENA, "router", "--listen", air_ep, "--connect", gs_ep])
-    time.sleep(0.5)
+    wait_for(
+        lambda: h.listening(h.air, "127.0.0.1", port + 1),
+        30.0,
+        "the air router listening",
+        details=lambda: h.log("router_air"),
+    )
     common = ["--arena", "fma"]
     # the ground station reaches its router through the namespace's own address on the veth side
     h.start(h.gs, "mocap", [*ARENA, "mocap", "--connect", gs_ep, *common])
@@ -206,8 +237,12 @@ def _first_transition(samples: list[dict], dst: str, after_vehicle_t: float):
 def test_veth_cut_sends_every_far_vehicle_into_the_failsafe_and_back(hosts, tmp_path):
     n = 3
     probe = _start_fleet(hosts, n, 17900 + os.getpid() % 500)
-    probe.wait(_flying(n), 60.0, "the fleet flying under offboard control")
-    time.sleep(1.0)
+    flying = probe.wait(_flying(n), 60.0, "the fleet flying under offboard control")
+    probe.wait(  # 1 s of hover on the vehicles' own clocks before the cut
+        lambda lat: all(lat[v]["t"] >= flying[v]["t"] + 1.0 for v in flying),
+        30.0,
+        "1 s of hover before the cut",
+    )
 
     # --- cut: every vehicle enters emergency within 100 ms of the cut
     t_cut = time.monotonic()
@@ -225,7 +260,8 @@ def test_veth_cut_sends_every_far_vehicle_into_the_failsafe_and_back(hosts, tmp_
         assert reason == "command_timeout", (vid, reason)
         assert probe.to_monotonic(vid, t_em) - t_cut < 0.100, (vid, t_em, vt_cut)
 
-    # --- restore before the crash landing ends (2 s hover + ~1.4 s landing from 1 m)
+    # --- restore before the crash landing ends (2 s hover + ~1.4 s landing from 1 m); the sleep is
+    # the length of the radio failure under test
     time.sleep(0.8)
     hosts.link(True)
     lat = probe.wait(
