@@ -247,6 +247,11 @@ def test_killed_vehicle_falls_and_powers_on_again_on_the_floor(arenas):
         assert abs(back.qx) < 1e-9 and abs(back.qy) < 1e-9, back  # level on its legs
     # after the 2 s calibration the ground station takes both off again; v03 flew throughout
     a.wait(lambda: a.all_flying(ids), TAKEOFF, "v01, v02 flying again")
-    assert not any(tr.dst == "emergency_hover" for tr in a.tel["v03"].transitions)
+    v03 = a.tel["v03"].transitions
+    assert not any(tr.dst == "emergency_hover" for tr in v03), (
+        v03,
+        a.log("v03"),
+        a.log("offboard"),
+    )
     for name in a.procs:
         assert a.alive(name), a.log(name)
