@@ -188,7 +188,7 @@ def test_kernel_cache_follows_every_model_source(tmp_path):
     assert base == jit.source_digest(root)
     (tmp_path / "arena" / "launcher.py").write_text("# not a kernel\n")
     assert jit.source_digest(tmp_path) == base
-    for edited in ("arena/offboard.py", "vehicle/hummingbird.py"):
+    for edited in ("arena/offboard.py", "vehicle/hummingbird.py", "channels/faults.py"):
         f = tmp_path / edited
         text = f.read_text()
         f.write_text(text + "\n# edited\n")

@@ -33,13 +33,13 @@ _CONSTANTS = (
 
 def source_digest(root: pathlib.Path = _ROOT) -> str:
     """Digest of every source that can end up inside a compiled kernel: the files that define
-    kernels (they mention ``jit``) and the constant modules above. Process, transport and
+    kernels (they decorate with ``@jit``) and the constant modules above. Process, transport and
     dashboard code does not count, so editing it does not force a recompile."""
     h = hashlib.sha256()
     for pkg in _PACKAGES:
         for p in sorted((root / pkg).glob("*.py")):
             text = p.read_bytes()
-            if b"jit" in text or f"{pkg}/{p.name}" in _CONSTANTS:
+            if b"@jit" in text or f"{pkg}/{p.name}" in _CONSTANTS:
                 h.update(p.name.encode())
                 h.update(text)
     return h.hexdigest()[:16]
