@@ -24,10 +24,12 @@ _ROOT = pathlib.Path(__file__).resolve().parents[1]
 _PACKAGES = ("vehicle", "arena", "mocap", "channels")
 # modules whose constants the kernels freeze at compile time without defining a kernel themselves
 _CONSTANTS = (
+    "vehicle/jit.py",
     "vehicle/hummingbird.py",
     "vehicle/phases.py",
     "vehicle/records.py",
     "vehicle/limits.py",
+    "channels/faults.py",  # the order of its SIM_KINDS numbers the simulator's fault kinds
 )
 
 
