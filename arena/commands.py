@@ -12,24 +12,44 @@ import math
 import sys
 import time
 
-from channels.args import DEFAULT_ENDPOINT, UsageError, arena_name, endpoints, vehicle_id
+from channels.args import (
+    DEFAULT_ENDPOINT,
+    UsageError,
+    add_access_options,
+    arena_name,
+    credential,
+    endpoints,
+    vehicle_id,
+)
 
 _usage = UsageError
 _endpoints = endpoints
 _arena_name = arena_name
 
 
-def _tool_session(args):
-    """A short-lived client session for a CLI tool: a one-line error if no router answers."""
+def _tool_session(args, role: str):
+    """A short-lived client session for a CLI tool of ``role``: a one-line error if no router
+    answers (or it refuses the credential)."""
     import zenoh
 
     from channels import session as zs
 
     eps = _endpoints(args.connect, "connect")
+    cred = credential(args, role)
     try:
-        return zs.open_session(connect=eps, timeout_ms=3000)
+        return zs.open_session(connect=eps, timeout_ms=3000, credential=cred)
     except zenoh.ZError:
-        raise RouterUnreachable(f"no router answers on {', '.join(eps)}") from None
+        raise RouterUnreachable(unreachable(eps, cred)) from None
+
+
+def unreachable(eps: list[str], cred) -> str:
+    """The one line for a session that could not open."""
+    also = (
+        f" or it refused the credential {cred.user!r}"
+        if cred is not None
+        else " (or it admits only users with credentials: leave out --insecure)"
+    )
+    return f"no router answers on {', '.join(eps)}{also}"
 
 
 class RouterUnreachable(Exception):
@@ -65,27 +85,39 @@ def _common(p, connect: bool = True) -> None:
             help=f"router endpoint (default {DEFAULT_ENDPOINT})",
         )
     p.add_argument("--arena", default="fma", help="arena name, the key prefix (default fma)")
+    add_access_options(p)
 
 
 # ------------------------------------------------------------------------------------- router
 
 
 def cmd_router(args) -> int:
+    from channels import credentials
     from channels.runtime import realtime, rt_priority
     from channels.session import run_router
 
     listen = _endpoints(args.listen, "listen") or [DEFAULT_ENDPOINT]
     connect = _endpoints(args.connect, "connect")
+    store = None
+    if args.insecure:
+        print("arena router: warning: --insecure: any client may connect and do anything",
+              file=sys.stderr, flush=True)  # fmt: skip
+    else:
+        try:
+            store = credentials.ensure(args.state_dir)
+        except (credentials.CredentialError, OSError) as exc:
+            raise _usage(f"--state-dir: {exc}") from None
     # every command crosses the router: its threads run under SCHED_FIFO at the priority of the
     # other processes' Zenoh threads, so a command is not queued behind ordinary work
     sched = realtime(rt_priority() // 2)
     also = f", linking to {', '.join(connect)}" if connect else ""
+    who = "anyone" if store is None else f"{len(store.users)} users of {store.path}"
     print(
-        f"arena router: listening on {', '.join(listen)}{also} ({sched})",
+        f"arena router: listening on {', '.join(listen)}{also} ({sched}), admitting {who}",
         file=sys.stderr,
         flush=True,
     )
-    run_router(listen, connect=connect or None)
+    run_router(listen, connect=connect or None, store=store)
     return 0
 
 
@@ -122,6 +154,7 @@ def cmd_vehicle(args) -> int:
         duration=args.duration,
         firmware_params=fwp,
         draws=draws,
+        credential=credential(args, "vehicle", ids),
     )
 
 
@@ -181,6 +214,7 @@ def cmd_mocap(args) -> int:
         rate_hz=args.rate,
         duration=args.duration,
         model=model,
+        credential=credential(args, "mocap"),
     )
 
 
@@ -212,7 +246,13 @@ def cmd_offboard(args) -> int:
         retakeoff=not args.no_retakeoff,
     )
     return ground_process.run(
-        _endpoints(args.connect, "connect"), _arena_name(args.arena), spec, duration=args.duration
+        _endpoints(args.connect, "connect"),
+        _arena_name(args.arena),
+        spec,
+        duration=args.duration,
+        credential=credential(args, "ground"),
+        ground=vehicle_id(args.id, "--id") if args.id else None,
+        take_over=args.take_over,
     )
 
 
@@ -227,7 +267,7 @@ def cmd_inject(args) -> int:
     kind = faults.from_cli(args.kind)
     target = args.target or ""
     if kind == "list":
-        s = _tool_session(args)
+        s = _tool_session(args, "operator")
         try:
             time.sleep(0.2)
             fl = fault_board.fetch_faults(s, arena, timeout=1.0)
@@ -265,7 +305,7 @@ def cmd_inject(args) -> int:
             )
     except faults.BadFault as exc:
         raise _usage(str(exc)) from None
-    s = _tool_session(args)
+    s = _tool_session(args, "operator")
     try:
         heard = fault_board.publish(s, arena, ev, wait=2.0)  # wait for the routes, then put
         time.sleep(0.05)
@@ -348,7 +388,7 @@ def format_status(rows: list[dict]) -> str:
 
 @_reports_router
 def cmd_status(args) -> int:
-    s = _tool_session(args)
+    s = _tool_session(args, "observer")
     try:
         time.sleep(0.2)
         rows = fleet_status(s, _arena_name(args.arena))
@@ -411,6 +451,9 @@ def cmd_up(args) -> int:
         dashboard=not args.no_dashboard,
         duration=args.duration,
         dashboard_port=args.dashboard_port,
+        state_dir=None if args.insecure else args.state_dir,
+        insecure=args.insecure,
+        restart=not args.no_restart,
     )
 
 
@@ -440,6 +483,7 @@ def register(sub) -> None:
         help="another router to link to, e.g. the ground station's on a second host (repeatable;"
         " retried until it answers)",
     )
+    add_access_options(p)
     p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("vehicle", help="run simulated vehicle(s) in real time at 800 Hz")
@@ -484,6 +528,16 @@ def register(sub) -> None:
         default=0.05,
         metavar="S",
         help="no frame for S s: mocap lost, commands carry the flag (default 0.05; sim 0.02)",
+    )
+    p.add_argument(
+        "--id",
+        default=None,
+        help="this ground station's id (default ground; ground-<pid> when taking over)",
+    )
+    p.add_argument(
+        "--take-over",
+        action="store_true",
+        help="take every vehicle from the ground station that owns it now",
     )
     p.add_argument("--duration", type=float, default=0.0)
     _model_option(p)
@@ -566,7 +620,13 @@ def register(sub) -> None:
         "--duration", type=float, default=0.0, metavar="S", help="stop after S s (0: Ctrl-C)"
     )
     p.add_argument("--arena", default="fma", help="arena name, the key prefix")
+    p.add_argument(
+        "--no-restart",
+        action="store_true",
+        help="report a child that dies, do not start it again",
+    )
     _model_option(p, seed=True)
+    add_access_options(p)
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser(

@@ -8,18 +8,24 @@ hears from each vehicle, and sends the state updates and commands it returns.
 A vehicle whose liveliness token goes (a ``kill`` fault cut its power, its process stopped) is no
 longer commanded. When its token comes back it starts from scratch: wait for its power-on
 calibration, take off vertically from where it lies, fly its mission about its pad.
+
+A vehicle obeys only its owner (channels.messages.Lease): the station asks each vehicle for a
+lease under its own id and a secret token, and commands only the vehicles whose telemetry names
+it their owner. It asks when the vehicle has no owner or its owner's liveliness token has gone,
+or always with ``take_over``; a vehicle another live ground station owns is left alone.
 """
 
 from __future__ import annotations
 
 import math
-import time
+import secrets
 from dataclasses import dataclass
 
 import numpy as np
 
 from arena import offboard, stages
 from arena.pads import spawn_position
+from channels import messages as msg
 from vehicle.jit import jit
 from vehicle.phases import PHASES
 
@@ -67,8 +73,12 @@ class Track:
     index: int
     present: bool = True
     reason: str = ""  # the reason of its last transition, as it reported it
+    owner: str = ""  # its owner, as it reported it
+    epoch: int = 0  # its lease's epoch, as it reported it
+    t_asked: float = -math.inf  # when we last asked it for a lease
     cmd_pub: object = None
     upd_pub: object = None
+    lease_pub: object = None
 
 
 @jit
@@ -94,11 +104,27 @@ def commands(gs, ob, op, mission, present, t, cmd, due) -> None:
         due[i] = present[i] and stages.command(gs[i], ob[i], op[i], mission[i], t, cmd[i])
 
 
-class Ground:
-    """Records and stage machine of the ground station for a fleet; transport-free."""
+LEASE_RETRY = 0.2  # s between two lease requests to one vehicle
 
-    def __init__(self, spec: MissionSpec | None = None, capacity: int = 16):
+
+class Ground:
+    """Records and stage machine of the ground station for a fleet; transport-free.
+
+    ``owner`` is the station's id (its liveliness token is alive/offboard/<owner>), ``token`` the
+    secret of its leases; ``take_over`` asks for every vehicle, owned or not."""
+
+    def __init__(
+        self,
+        spec: MissionSpec | None = None,
+        capacity: int = 16,
+        owner: str = "ground",
+        take_over: bool = False,
+    ):
         self.spec = spec or MissionSpec()
+        self.owner = owner
+        self.token = secrets.randbelow(2**62 - 1) + 1
+        self.take_over = take_over
+        self.grounds_alive: set[str] = set()  # ground stations whose token is alive
         self.tracks: dict[str, Track] = {}
         self.by_index: list[Track] = []
         self._alloc(capacity)
@@ -107,6 +133,7 @@ class Ground:
         ob, op, mi = offboard.new(cap)
         gs, gp = stages.GROUND_STATE.new(cap), stages.GROUND_PARAMS.new(cap, **self.spec.params())
         present = np.zeros(cap, dtype=np.bool_)
+        owned = np.zeros(cap, dtype=np.bool_)
         op["mocap_timeout"] = self.spec.mocap_timeout
         op["drag_lin"], op["drag_quad"] = self.spec.feedforward
         old = getattr(self, "ob", None)
@@ -114,8 +141,11 @@ class Ground:
             n = len(old)
             ob[:n], op[:n], mi[:n] = self.ob, self.op, self.mission
             gs[:n], gp[:n], present[:n] = self.gs, self.gp, self.present
+            owned[:n] = self.owned
         self.ob, self.op, self.mission, self.gs, self.gp = ob, op, mi, gs, gp
-        self.present = present
+        self.present = present  # its liveliness token is alive
+        self.owned = owned  # it obeys us
+        self.active = np.zeros(cap, dtype=np.bool_)  # present and owned: run, command
         self.cmd = np.zeros((cap, 5))
         self.due = np.zeros(cap, dtype=np.bool_)
 
@@ -151,13 +181,8 @@ class Ground:
 
     def _reset(self, tr: Track, t: float) -> None:
         i = tr.index
-        self.ob[i] = offboard.OFFBOARD_STATE.new(1)[0]
-        # sequence numbers start from the wall clock in ms (> 60 per s of any earlier run), so a
-        # restarted ground station is not taken for a replay of stale commands
-        seq0 = int(time.time() * 1000.0)
-        self.ob["cmd_seq"][i] = seq0
-        self.ob["upd_seq"][i] = seq0
-        self.mission[i] = offboard.MISSION.new(1)[0]
+        self.ob[i] = offboard.OFFBOARD_STATE.new(1)[0]  # sequence numbers from 0: each lease
+        self.mission[i] = offboard.MISSION.new(1)[0]  # counts its own (vehicle.host.grant)
         gs = self.gs[i]
         gs["stage"], gs["t_stage"] = stages.WAIT, t
         gs["t_heard"], gs["phase"], gs["calibrating"] = -math.inf, stages.NO_PHASE, False
@@ -170,7 +195,9 @@ class Ground:
             self.present[tr.index] = False
             self.gs["stage"][tr.index], self.gs["t_stage"][tr.index] = stages.WAIT, t
 
-    def heard(self, vid: str, phase: str, reason: str, t: float) -> Track:
+    def heard(
+        self, vid: str, phase: str, reason: str, t: float, owner: str = "", epoch: int = 0
+    ) -> Track:
         """The vehicle's telemetry arrived at t: what it says of itself (discovered if new)."""
         tr = self.tracks.get(vid) or self.add(vid, t)
         if tr.present:
@@ -179,7 +206,38 @@ class Ground:
             gs["phase"] = PHASES.index(phase) if phase in PHASES else stages.NO_PHASE
             gs["calibrating"] = reason == "calibrating"
             tr.reason = reason
+            self._owner(tr, owner, epoch, t)
         return tr
+
+    def _owner(self, tr: Track, owner: str, epoch: int, t: float) -> None:
+        tr.owner, tr.epoch = owner, epoch
+        mine = owner == self.owner
+        if self.owned[tr.index] and not mine:  # taken over: it starts from scratch if it returns
+            self.gs["stage"][tr.index], self.gs["t_stage"][tr.index] = stages.WAIT, t
+        self.owned[tr.index] = mine
+
+    def lease_requests(self, t: float) -> list[tuple[Track, msg.Lease]]:
+        """The lease requests due now: a vehicle that is not ours, whose owner is gone (or none),
+        or any with ``take_over``; at most one per LEASE_RETRY s each."""
+        out = []
+        for tr in self.by_index:
+            if not tr.present or self.owned[tr.index] or t - tr.t_asked < LEASE_RETRY:
+                continue
+            if self.take_over or not tr.owner or tr.owner not in self.grounds_alive:
+                tr.t_asked = t
+                out.append(
+                    (tr, msg.Lease(owner=self.owner, token=self.token, take_over=self.take_over))
+                )
+        return out
+
+    def others(self) -> dict[str, str]:
+        """Vehicles another live ground station owns: vid -> owner."""
+        return {
+            tr.vid: tr.owner
+            for tr in self.by_index
+            if tr.present and tr.owner and tr.owner != self.owner
+            and tr.owner in self.grounds_alive
+        }  # fmt: skip
 
     def stage(self, vid: str) -> str:
         return stages.STAGES[int(self.gs["stage"][self.tracks[vid].index])]
@@ -202,11 +260,13 @@ class Ground:
         stages.take_off(self.gs[i], self.gp[i], self.ob[i], self.op[i], self.mission[i], t)
 
     def update_stages(self, t: float) -> None:
-        supervise_all(self.gs, self.gp, self.ob, self.op, self.mission, self.present, t)
+        np.logical_and(self.present, self.owned, out=self.active)
+        supervise_all(self.gs, self.gp, self.ob, self.op, self.mission, self.active, t)
 
     def step_commands(self, t: float) -> list[tuple[Track, np.ndarray]]:
         """Commands due now: (track, (c, p, q, r, mocap_ok))."""
-        commands(self.gs, self.ob, self.op, self.mission, self.present, t, self.cmd, self.due)
+        np.logical_and(self.present, self.owned, out=self.active)
+        commands(self.gs, self.ob, self.op, self.mission, self.active, t, self.cmd, self.due)
         return [(self.by_index[i], self.cmd[i]) for i in np.flatnonzero(self.due)]
 
 

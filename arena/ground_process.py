@@ -7,8 +7,13 @@ Each 2 ms tick reads as
 * **step**: frames into the estimator, a state update due at 10 Hz per vehicle; the stage machine
   (arena.stages) at 125 Hz; the commands due at 60 Hz per vehicle;
 * **outputs**: state updates (reliable) and commands (real-time priority, dropped rather than
-  queued under congestion), each through its vehicle's link model (faults);
+  queued under congestion), each through its vehicle's link model (faults), both carrying the
+  station's lease; lease requests to the vehicles it does not own yet (arena.ground);
 * **faults**: the fault table's link state of every vehicle.
+
+The station's identity is ``--id`` (its token alive/offboard/<id>): one that is already alive
+refuses to start, and so does any second ground station of the arena unless ``--take-over``,
+which takes every vehicle from the station that owns it.
 
 ``MissionSpec.feedforward`` is the drag the controller feeds forward for every vehicle (`arena
 offboard --model`: the model the fleet flies), as the simulator does.
@@ -16,6 +21,7 @@ offboard --model`: the model the fleet flies), as the simulator does.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -34,16 +40,16 @@ STAGES_EVERY = 4  # ticks: the stage machine at 125 Hz is plenty (its timeouts a
 FRAMES_PER_TICK = 4096
 
 
-def update_message(seq: int, u: list[float]) -> msg.StateUpdate:
+def update_message(seq: int, u: list[float], lease: int) -> msg.StateUpdate:
     """A state update from offboard.frame_received's (x, y, z, vx, vy, vz, phi, theta, psi,
     stationary)."""
     return msg.StateUpdate(
         seq=seq, x=u[0], y=u[1], z=u[2], vx=u[3], vy=u[4], vz=u[5],
-        phi=u[6], theta=u[7], psi=u[8], stationary=bool(u[9] > 0.5),
+        phi=u[6], theta=u[7], psi=u[8], stationary=bool(u[9] > 0.5), lease=lease,
     )  # fmt: skip
 
 
-def command_message(seq: int, c: np.ndarray) -> msg.Command:
+def command_message(seq: int, c: np.ndarray, lease: int) -> msg.Command:
     """A command from (c, p, q, r, mocap_ok), stamped with the sender's clock for latency."""
     return msg.Command(
         seq=seq,
@@ -53,7 +59,22 @@ def command_message(seq: int, c: np.ndarray) -> msg.Command:
         r=float(c[3]),
         mocap_ok=bool(c[4] > 0.5),
         sent_ns=time.time_ns(),
+        lease=lease,
     )
+
+
+def other_grounds(session, arena: str) -> list[str]:
+    """The ids of the ground stations alive in the arena."""
+    found = zs.alive_keys(session, keys.alive(arena, "offboard", "*"), 2.0)
+    return sorted(keys.parse_alive(k, arena)[1] for k in found)
+
+
+def ground_id(requested: str | None, take_over: bool, alive: list[str]) -> str:
+    """This station's id: ``requested``, else ``ground`` (``ground-<pid>`` when taking over
+    from a live ``ground``)."""
+    if requested:
+        return requested
+    return "ground" if not (take_over and "ground" in alive) else f"ground-{os.getpid()}"
 
 
 def run(
@@ -63,30 +84,48 @@ def run(
     duration: float = 0.0,
     listen=None,
     log=sys.stderr,
+    credential=None,
+    ground: str | None = None,
+    take_over: bool = False,
 ) -> int:
     spec = spec or MissionSpec()
-    g = Ground(spec)
     frames = np.zeros((FRAMES_PER_TICK, 9))
     upd = np.zeros((FRAMES_PER_TICK, 10))
     due = np.zeros(FRAMES_PER_TICK, dtype=np.bool_)
-    warm_up(g, frames, upd, due)
-    warm_up_link()
-
     priority = rt_priority()
     realtime(priority // 2)  # Zenoh's threads inherit it: commands leave without queueing
-    session = zs.open_session(connect=connect, listen=listen)
+    session = zs.open_session(connect=connect, listen=listen, credential=credential)
+    alive_now = other_grounds(session, arena)
+    gid = ground_id(ground, take_over, alive_now)
+    refuse = ""
+    if alive_now and not take_over:
+        refuse = (
+            f"arena {arena} already has a ground station ({', '.join(alive_now)}): stop it, "
+            "or start this one with --take-over"
+        )
+    elif gid in alive_now:
+        refuse = f"ground station {gid!r} is already alive in arena {arena}: choose another --id"
+    if refuse:
+        session.close()
+        print(f"arena offboard: error: {refuse}", file=log, flush=True)
+        return 2
+    g = Ground(spec, owner=gid, take_over=take_over)
     # the mocap service's batches, not the per-vehicle keys: one decode per frame, and no
     # subscriber on the per-vehicle keys, so the mocap service does not publish them for us
     poses = zs.queue_subscriber(session, keys.batch(arena, keys.MOCAP_SOURCE, "mocap"), 4096)
     tels = zs.queue_subscriber(session, keys.telemetry(arena, "*"), 16384)
     alive = zs.liveliness_subscriber(session, keys.alive(arena, "vehicle", "*"))
+    grounds = zs.liveliness_subscriber(session, keys.alive(arena, "offboard", "*"))
     faults = fault_board.FaultBoard(session, arena, serve=True)
-    token = zs.declare_alive(session, keys.alive(arena, "offboard", "offboard"))
+    token = zs.declare_alive(session, keys.alive(arena, "offboard", gid))
+    warm_up(g, frames, upd, due)
+    warm_up_link()
 
     def attach(tr: Track) -> None:
         if tr.cmd_pub is None:
             tr.cmd_pub = LinkedPublisher(zs.command_publisher(session, keys.cmd(arena, tr.vid)))
             tr.upd_pub = LinkedPublisher(zs.data_publisher(session, keys.update(arena, tr.vid)))
+            tr.lease_pub = zs.data_publisher(session, keys.lease(arena, tr.vid))
             apply_faults(tr)
 
     def apply_faults(tr: Track) -> None:
@@ -100,9 +139,11 @@ def run(
     realtime(priority // 2)  # below the vehicles' 800 Hz loops
     pacer = Pacer(TICK)
     n_cmd = n_upd = rejected = 0
+    owners: dict[str, str] = {}  # vehicles another live station owns, as last reported
     print(
-        f"arena offboard: mission {spec.kind} on {connect or listen} (arena {arena}, drag "
-        f"feed-forward {spec.feedforward[0]:g} /s, {spec.feedforward[1]:g} /m)",
+        f"arena offboard {gid}: mission {spec.kind} on {connect or listen} (arena {arena}, drag "
+        f"feed-forward {spec.feedforward[0]:g} /s, {spec.feedforward[1]:g} /m"
+        f"{', taking over' if take_over else ''})",
         file=log,
         flush=True,
     )
@@ -122,9 +163,27 @@ def run(
                         attach(g.add(vid, t))
                     else:
                         g.remove(vid, t)
+                while (s := grounds.try_recv()) is not None:
+                    try:
+                        _, other = keys.parse_alive(s.key_expr, arena)
+                    except ValueError:
+                        continue
+                    (g.grounds_alive.add if zs.is_put(s) else g.grounds_alive.discard)(other)
                 if faults.poll():
                     for tr in g.by_index:
                         apply_faults(tr)
+                for tr, lease in g.lease_requests(t):
+                    if tr.lease_pub is not None:
+                        tr.lease_pub.put(msg.encode(lease))
+                now_owned = g.others()
+                for vid in sorted(now_owned.keys() - owners.keys()):
+                    print(
+                        f"arena offboard {gid}: {vid} is owned by {now_owned[vid]}: not "
+                        "commanding it (--take-over takes it)",
+                        file=log,
+                        flush=True,
+                    )
+                owners = now_owned
             while (s := tels.try_recv()) is not None:
                 try:
                     tel = msg.decode(s.payload.to_bytes(), msg.Telemetry)
@@ -133,7 +192,7 @@ def run(
                     continue
                 known = g.tracks.get(tel.id)
                 if known is None or known.present:  # a new one is discovered by its telemetry
-                    attach(g.heard(tel.id, tel.phase, tel.reason, t))
+                    attach(g.heard(tel.id, tel.phase, tel.reason, t, tel.owner, tel.lease_epoch))
             n = 0
             tracks = g.tracks
             while n < FRAMES_PER_TICK - 256 and (s := poses.try_recv()) is not None:
@@ -159,15 +218,16 @@ def run(
                 g.ingest(frames, n, t, upd, due)
                 for j in np.flatnonzero(due[:n]):
                     tr = g.by_index[int(frames[j, 0])]
-                    if tr.upd_pub is not None:
-                        u = update_message(int(g.ob["upd_seq"][tr.index]), upd[j].tolist())
+                    if tr.upd_pub is not None and g.owned[tr.index]:
+                        seq = int(g.ob["upd_seq"][tr.index])
+                        u = update_message(seq, upd[j].tolist(), g.token)
                         tr.upd_pub.put(msg.encode(u), now)
                         n_upd += 1
             if k % STAGES_EVERY == 1:
                 g.update_stages(t)
             for tr, c in g.step_commands(t):
                 if tr.cmd_pub is not None:
-                    cm = command_message(int(g.ob["cmd_seq"][tr.index]), c)
+                    cm = command_message(int(g.ob["cmd_seq"][tr.index]), c, g.token)
                     tr.cmd_pub.put(msg.encode(cm), now)
                     n_cmd += 1
             for tr in g.by_index:  # delayed (degraded-link) messages that are due
@@ -178,11 +238,12 @@ def run(
                 break
     finally:
         stop.restore()
-        undeclare_quietly(token)
+        undeclare_quietly(token, grounds)
         faults.close()
         session.close()
         print(
-            f"arena offboard: stopped, {n_cmd} commands, {n_upd} updates, {rejected} rejected",
+            f"arena offboard {gid}: stopped, {n_cmd} commands, {n_upd} updates, "
+            f"{rejected} rejected",
             file=log,
             flush=True,
         )

@@ -1,25 +1,35 @@
 """`arena up`: the whole live arena as separate OS processes, supervised.
 
-The model kernels are compiled (or loaded from their cache) once, here, before any child starts,
-so the children only load them. Then the router (we wait until its port accepts connections),
-the mocap service, the ground station, N vehicles (``--per-process K`` hosts K per process) and
-the dashboard, each its own process group (arena.processes). The launcher reports the dashboard's
-address and when every vehicle is in offboard flight; a child that exits while the arena is up is
-reported with its exit status; Ctrl-C or SIGTERM stops every child.
+The arena's credentials are created on first use (channels.credentials: a user per role and per
+vehicle host, in the state directory), and the model kernels are compiled (or loaded from their
+cache) once, here, before any child starts, so the children only load them. Then the router (we
+wait until its port accepts connections), the mocap service, the ground station, N vehicles
+(``--per-process K`` hosts K per process) and the dashboard, each its own process group
+(arena.processes), each finding its own credential. The launcher reports the dashboard's address
+and when every vehicle is in offboard flight. A child that exits while the arena is up is
+reported and started again, after a backoff that doubles with each restart, up to
+``MAX_RESTARTS`` within ``RESTART_WINDOW`` s (``--no-restart``: reported only); Ctrl-C or SIGTERM
+stops every child.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
 
 from arena.processes import ARENA, Child, Children, arena_argv, port_taken, wait_port
+from channels import credentials
 from channels.runtime import SignalStop
 
 __all__ = ["ARENA", "Child", "plan", "up", "wait_port", "compile_kernels"]
 
+RESTART_BACKOFF = 0.5  # s before the first restart of a child; doubles with each restart
+RESTART_BACKOFF_MAX = 8.0  # s
+MAX_RESTARTS = 5  # restarts of one child within RESTART_WINDOW, then it stays down
+RESTART_WINDOW = 60.0  # s
 ONE_EACH_UP_TO = 8
 MAX_VEHICLE_PROCESSES = 4
 """Auto packing: one process per vehicle up to 8 vehicles (a killed process takes one vehicle
@@ -89,6 +99,7 @@ def plan(
     dashboard_port: int = 8080,
     model: list[str] | None = None,
     seed: int = 0,
+    insecure: bool = False,
 ) -> list[Child]:
     """The children of `arena up`, in start order; ``per_process <= 0``: auto_per_process.
 
@@ -96,10 +107,11 @@ def plan(
     error model: the vehicles fly it (with ``--seed`` for their draws), the ground station feeds
     its drag forward, the mocap service measures with its noise."""
     ep = f"tcp/127.0.0.1:{router_port}"
-    common = ["--connect", ep, "--arena", arena]
+    secure = ["--insecure"] if insecure else []
+    common = ["--connect", ep, "--arena", arena, *secure]
     models = [a for item in model or [] for a in ("--model", item)]
     kids = [
-        Child("router", arena_argv("router", "--listen", ep)),
+        Child("router", arena_argv("router", "--listen", ep, *secure)),
         Child("mocap", arena_argv("mocap", *models, *common)),
         Child(
             "offboard",
@@ -128,14 +140,31 @@ def plan(
     return kids
 
 
+def vehicle_hosts(kids: list[Child]) -> list[list[str]]:
+    """The vehicle ids of each vehicle process among ``kids``."""
+    from channels.identity import hosted_ids
+
+    out = []
+    for k in kids:
+        if k.name.startswith("vehicle "):
+            a = k.argv
+            out.append(hosted_ids(a[a.index("--id") + 1], int(a[a.index("--count") + 1])))
+    return out
+
+
+def backoff(restarts: int) -> float:
+    """Seconds before a child's next restart, after ``restarts`` restarts."""
+    return min(RESTART_BACKOFF * 2.0**restarts, RESTART_BACKOFF_MAX)
+
+
 class FlightWatch:
     """The launcher's own look at the fleet: how many vehicles report offboard flight."""
 
-    def __init__(self, endpoint: str, arena: str):
+    def __init__(self, endpoint: str, arena: str, credential=None):
         from channels import keys
         from channels import session as zs
 
-        self.session = zs.open_session(connect=[endpoint], timeout_ms=5000)
+        self.session = zs.open_session(connect=[endpoint], timeout_ms=5000, credential=credential)
         self.sub = zs.latest_subscriber(self.session, keys.telemetry(arena, "*"), 4096)
         self.phase: dict[str, str] = {}
 
@@ -171,6 +200,9 @@ def up(
     dashboard_port: int = 8080,
     model: list[str] | None = None,
     seed: int = 0,
+    state_dir: str | None = None,
+    insecure: bool = False,
+    restart: bool = True,
 ) -> int:
     t_start = time.monotonic()
     if port_taken("127.0.0.1", router_port):
@@ -192,7 +224,20 @@ def up(
         dashboard_port,
         model,
         seed,
+        insecure,
     )
+    watcher = None
+    if not insecure:
+        try:
+            store = credentials.ensure(state_dir, hosts=vehicle_hosts(kids))
+        except (credentials.CredentialError, OSError) as exc:
+            print(f"arena up: error: credentials: {exc}", file=log, flush=True)
+            return 2
+        env = {**os.environ, credentials.STATE_ENV: str(store.path.resolve())}
+        for k in kids:
+            k.env = env
+        watcher = store.for_role("observer", arena)
+        print(f"arena up: credentials in {store.path}", file=log, flush=True)
     stop = SignalStop()
     status = 0
     children = Children()
@@ -215,8 +260,10 @@ def up(
         )
         if dashboard:
             print(f"arena up: dashboard on http://127.0.0.1:{dashboard_port}", file=log, flush=True)
-        watch = FlightWatch(f"tcp/127.0.0.1:{router_port}", arena) if vehicles else None
+        if vehicles:
+            watch = FlightWatch(f"tcp/127.0.0.1:{router_port}", arena, watcher)
         flying = 0
+        due: dict[str, float] = {}  # children to start again, and when
         t_end = time.monotonic() + duration if duration > 0 else math.inf
         while not stop.flag and time.monotonic() < t_end:
             time.sleep(0.2)
@@ -230,14 +277,25 @@ def up(
                         flush=True,
                     )
                 flying = n
+            now = time.monotonic()
             for c in children.children:
                 rc = c.exited()
                 if rc is not None and not c.reported:
                     c.reported = True
                     status = 1
                     how = f"killed by signal {-rc}" if rc < 0 else f"exited with status {rc}"
-                    print(f"arena up: {c.name} (pid {c.pid}) {how}", file=log, flush=True)
-            if all(c.reported for c in children.children):
+                    recent = [t for t in c.restarts if now - t < RESTART_WINDOW]
+                    if restart and len(recent) < MAX_RESTARTS:
+                        due[c.name] = now + backoff(len(recent))
+                        again = f"; starting it again in {due[c.name] - now:.1f} s"
+                    else:
+                        again = "" if not restart else f"; {MAX_RESTARTS} restarts: left down"
+                    print(f"arena up: {c.name} (pid {c.pid}) {how}{again}", file=log, flush=True)
+                if c.name in due and now >= due[c.name] and not stop.flag:
+                    del due[c.name]
+                    children.restart(c, now)
+                    print(f"arena up: {c.name} started again (pid {c.pid})", file=log, flush=True)
+            if not due and all(c.reported for c in children.children):
                 print("arena up: every process has exited", file=log, flush=True)
                 break
     finally:

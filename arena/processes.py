@@ -14,7 +14,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 ARENA = [sys.executable, "-m", "arena"]
@@ -42,6 +42,8 @@ class Child:
     proc: subprocess.Popen | None = None
     reported: bool = False  # its exit has been reported
     stopped: bool = False  # we stopped it (its exit is no news)
+    env: dict | None = None  # its environment (None: the parent's)
+    restarts: list = field(default_factory=list)  # monotonic times it was started again
 
     @property
     def pid(self) -> int:
@@ -52,12 +54,12 @@ class Child:
         return None if self.proc is None else self.proc.poll()
 
 
-def spawn(child: Child, env: dict | None = None, stdout=None, stderr=None) -> Child:
+def spawn(child: Child, stdout=None, stderr=None) -> Child:
     child.proc = subprocess.Popen(
         child.argv,
         start_new_session=True,  # own session and process group
         preexec_fn=_pdeathsig if sys.platform.startswith("linux") else None,
-        env=env,
+        env=child.env,
         stdout=stdout,
         stderr=stderr,
     )
@@ -122,8 +124,15 @@ class Children:
         else:
             with open(self.logdir / f"{child.name}.log", "ab") as log:
                 spawn(child, stdout=log, stderr=log)
-        self.children.append(child)
+        if child not in self.children:
+            self.children.append(child)
         return child
+
+    def restart(self, child: Child, now: float) -> Child:
+        """Start a child that exited again (it keeps its place in the start order)."""
+        child.restarts.append(now)
+        child.reported = False
+        return self.start(child)
 
     def stop(self, child: Child) -> int | None:
         child.stopped = True

@@ -9,7 +9,8 @@ uses too. Each 1.25 ms step reads as
 * **outputs**: truth at 200 Hz for the mocap service (one TruthBatch for all hosted vehicles;
   the per-vehicle truth keys only while someone subscribes to them), telemetry at exactly 30 Hz
   per vehicle, staggered over the steps;
-* **faults**: at 20 Hz, the fault table's link state and power cuts.
+* **faults and leases**: at 20 Hz, the fault table's link state and power cuts, and the lease
+  requests of ground stations (a vehicle obeys only its owner: vehicle.host.grant).
 
 A payload that fails to decode is counted in ``rejected_decode``; the firmware counts NaN,
 out-of-range and stale values itself. Telemetry reports both latencies of the last command:
@@ -68,6 +69,9 @@ class Hosted:
     held_cmds: int = 0  # commands that arrived during the power-on calibration
     n_transitions: int = 0
     transitions: list = field(default_factory=list)
+    owner: str = ""  # the ground station whose lease it obeys
+    epoch: int = 0  # leases granted since start
+    refused: int = 0  # lease requests refused (another owner is alive)
 
 
 def telemetry_schedule(k: int) -> list[list[int]]:
@@ -124,6 +128,9 @@ def telemetry(
         cmd_latency_ms=h.cmd_latency_ms,
         cmd_accept_ms=h.cmd_accept_ms,
         transitions=h.transitions,
+        owner=h.owner,
+        lease_epoch=h.epoch,
+        foreign=int(v["foreign"]),
     )
 
 
@@ -177,11 +184,14 @@ class VehicleProcess:
         self.batch_seq = 0
         self.links = LinkSet()
         self.cmd_subs, self.upd_subs, self.truth_pubs, self.tokens = [], [], [], []
+        self.lease_subs = []
+        self.owners_alive: set[str] = set()  # ground stations whose token is alive
         for h in self.hosted:
             self.cmd_subs.append(
                 zs.callback_subscriber(session, keys.cmd(arena, h.vid), self._on_command(h))
             )
             self.upd_subs.append(zs.latest_subscriber(session, keys.update(arena, h.vid), 16))
+            self.lease_subs.append(zs.latest_subscriber(session, keys.lease(arena, h.vid), 4))
             self.truth_pubs.append(zs.stream_publisher(session, keys.truth(arena, h.vid)))
             self.links.add(
                 h.vid,
@@ -191,6 +201,7 @@ class VehicleProcess:
             self.tokens.append(zs.declare_alive(session, keys.alive(arena, "vehicle", h.vid)))
         self.tel_pubs = [self.links.get(vid, "telemetry") for vid in ids]
         self.batch_pub = zs.stream_publisher(session, keys.batch(arena, ids[0], "truth"))
+        self.owner_watch = zs.liveliness_subscriber(session, keys.alive(arena, "offboard", "*"))
         self.faults = fault_board.FaultBoard(session, arena, serve=False)
 
     def _on_command(self, h: Hosted):
@@ -210,7 +221,7 @@ class VehicleProcess:
                 h.held_cmds += 1  # calibrating on the floor: not yet
                 return
             t = self.steps * host.DT
-            ok = host.accept_command(fw, fp, i, c.seq, c.c, c.p, c.q, c.r, c.mocap_ok, t)
+            ok = host.accept_command(fw, fp, i, c.lease, c.seq, c.c, c.p, c.q, c.r, c.mocap_ok, t)
             if ok and c.sent_ns > 0:
                 h.cmd_accept_ms = (time.time_ns() - c.sent_ns) / 1e6
                 self.pending.append((h, c.sent_ns))  # after the latch: see step()
@@ -233,6 +244,7 @@ class VehicleProcess:
                     continue
                 row = upds[n]
                 row["index"] = i
+                row["lease"] = u.lease
                 row["seq"] = u.seq
                 row["x"], row["y"], row["z"] = u.x, u.y, u.z
                 row["vx"], row["vy"], row["vz"] = u.vx, u.vy, u.vz
@@ -294,6 +306,44 @@ class VehicleProcess:
                 row = self.truth_buf[i].tolist()
                 self.truth_pubs[i].put(msg.encode(truth(h, row, t_state)))
 
+    def leases(self) -> None:
+        """Ground stations coming and going, and their lease requests (messages.Lease)."""
+        while (s := self.owner_watch.try_recv()) is not None:
+            try:
+                _, owner = keys.parse_alive(s.key_expr, self.arena)
+            except ValueError:
+                continue
+            if zs.is_put(s):
+                self.owners_alive.add(owner)
+            else:
+                self.owners_alive.discard(owner)
+        for h, sub in zip(self.hosted, self.lease_subs, strict=True):
+            while (s := sub.try_recv()) is not None:
+                try:
+                    req = msg.decode(s.payload.to_bytes(), msg.Lease)
+                except msg.RejectedMessage:
+                    h.rejected_decode += 1
+                    continue
+                self._lease(h, req)
+
+    def _lease(self, h: Hosted, req: msg.Lease) -> None:
+        mine = req.owner == h.owner
+        if not (mine or not h.owner or req.take_over or h.owner not in self.owners_alive):
+            h.refused += 1
+            return
+        if mine and int(self.fw["lease"][h.index]) == req.token:
+            return  # its lease already
+        was = h.owner
+        h.owner = req.owner
+        h.epoch += 1
+        host.grant(self.fw, h.index, req.token)
+        how = f"taken over from {was}" if was and req.take_over else "granted"
+        print(
+            f"arena vehicle: {h.vid} lease {h.epoch} {how}: owner {h.owner}",
+            file=self.log,
+            flush=True,
+        )
+
     def apply_faults(self, t: float) -> None:
         """The fault table's verdict on every hosted vehicle: its telemetry link (a data-channel
         fault cuts both ways) and its power."""
@@ -334,6 +384,7 @@ class VehicleProcess:
 
     def close(self) -> None:
         undeclare_quietly(*(tok for i, tok in enumerate(self.tokens) if self.alive[i]))
+        undeclare_quietly(self.owner_watch)
         self.faults.close()
 
 
@@ -346,6 +397,7 @@ def run(
     log=sys.stderr,
     firmware_params: dict | None = None,
     draws: list[ErrorDraw] | None = None,
+    credential=None,
 ) -> int:
     """Run the hosted vehicles until SIGINT/SIGTERM (or ``duration`` s, if > 0).
 
@@ -357,7 +409,17 @@ def run(
     draws = draws or [ErrorDraw() for _ in ids]
     priority = rt_priority()
     realtime(priority // 2)  # Zenoh's threads, started now, inherit this (below the loop's)
-    session = zs.open_session(connect=connect, listen=listen)
+    session = zs.open_session(connect=connect, listen=listen, credential=credential)
+    taken = [v for v in ids if zs.alive_keys(session, keys.alive(arena, "vehicle", v), 2.0)]
+    if taken:
+        session.close()
+        print(
+            f"arena vehicle: error: {taken[0]} is already alive in arena {arena}: "
+            "one vehicle, one process",
+            file=log,
+            flush=True,
+        )
+        return 2
     vp = VehicleProcess(session, ids, arena, firmware_params, draws, log)
     stop = SignalStop()
     freeze_gc()  # a full collection would outlast the command timeout
@@ -378,8 +440,10 @@ def run(
             vp.inputs()
             vp.step(t)
             vp.outputs(now, pacer.late)
-            if vp.steps % FAULT_EVERY == 0 and vp.faults.poll():
-                vp.apply_faults(t)
+            if vp.steps % FAULT_EVERY == 0:
+                vp.leases()
+                if vp.faults.poll():
+                    vp.apply_faults(t)
             if duration and t >= duration:
                 break
     finally:

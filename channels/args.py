@@ -55,3 +55,39 @@ def in_range(name: str, value: float, lo: float, hi: float, unit: str = "") -> f
         u = f" {unit}" if unit else ""
         raise UsageError(f"--{name} must be in {lo:g}..{hi:g}{u}, got {value:g}")
     return value
+
+
+def add_access_options(p) -> None:
+    """``--state-dir`` and ``--insecure``: where a command finds its credential, or none."""
+    p.add_argument(
+        "--state-dir",
+        metavar="DIR",
+        default=None,
+        help="the arena's credentials (default $ARENA_STATE_DIR, else ~/.local/state/zenoh-arena)",
+    )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no authentication and no access control: anyone who reaches the router may "
+        "command any vehicle (with a warning)",
+    )
+
+
+def credential(args, role: str, ids: list[str] | None = None):
+    """The credential a command of ``role`` uses (channels.credentials), None with --insecure;
+    a missing one is a UsageError naming it."""
+    import sys
+
+    from channels import credentials
+
+    if getattr(args, "insecure", False):
+        print(
+            f"arena {args.command}: warning: --insecure: no authentication, no access control",
+            file=sys.stderr,
+        )
+        return None
+    try:
+        store = credentials.load(getattr(args, "state_dir", None))
+        return store.for_role(role, getattr(args, "arena", "fma"), ids)
+    except credentials.CredentialError as exc:
+        raise UsageError(str(exc)) from None

@@ -4,6 +4,7 @@ Layout (``<arena>`` defaults to ``fma``)::
 
     arena/<arena>/vehicle/<id>/cmd        offboard -> vehicle, command channel (Command)
     arena/<arena>/vehicle/<id>/update     offboard -> vehicle, data channel (StateUpdate)
+    arena/<arena>/vehicle/<id>/lease      offboard -> vehicle, take ownership (Lease)
     arena/<arena>/vehicle/<id>/telemetry  vehicle -> anyone (Telemetry)
     arena/<arena>/vehicle/<id>/truth      vehicle -> mocap service, simulation only (Truth)
     arena/<arena>/vehicle/<id>/events     vehicle -> anyone, discrete events
@@ -29,7 +30,7 @@ DEFAULT_ARENA = "fma"
 
 ROOT = "arena"
 
-LEAVES: frozenset[str] = frozenset({"cmd", "update", "telemetry", "truth", "events"})
+LEAVES: frozenset[str] = frozenset({"cmd", "update", "lease", "telemetry", "truth", "events"})
 """The per-vehicle channels."""
 
 BATCH_LEAVES: frozenset[str] = frozenset({"truth", "mocap"})
@@ -93,6 +94,10 @@ def cmd(arena: str | None, id: str) -> str:
 
 def update(arena: str | None, id: str) -> str:
     return vehicle(arena, id, "update")
+
+
+def lease(arena: str | None, id: str) -> str:
+    return vehicle(arena, id, "lease")
 
 
 def telemetry(arena: str | None, id: str) -> str:

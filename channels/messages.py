@@ -16,10 +16,12 @@ import msgspec
 
 from vehicle import limits
 
-SCHEMA = 1
+SCHEMA = 2
 """Bump when a field changes meaning; decoders refuse any other value."""
 
 Seq = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+LeaseToken = Annotated[int, msgspec.Meta(ge=0, le=2**62)]
+"""The secret of an owner's lease on a vehicle (0: none)."""
 Id = Annotated[str, msgspec.Meta(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$")]
 Schema = Annotated[int, msgspec.Meta(ge=SCHEMA, le=SCHEMA)]
 
@@ -51,6 +53,22 @@ class Command(msgspec.Struct, frozen=True, tag="cmd"):
     r: Rate
     mocap_ok: bool
     sent_ns: int = 0  # sender's clock, for latency measurement only; never used for control
+    lease: LeaseToken = 0  # the owner's lease: a vehicle obeys only its current owner
+    schema: Schema = SCHEMA
+
+
+class Lease(msgspec.Struct, frozen=True, tag="lease"):
+    """Ground station -> vehicle: take (or keep) ownership of the vehicle.
+
+    The vehicle grants it when it has no owner, when its owner's liveliness token has gone, when
+    ``owner`` is its owner already, or when ``take_over`` says so; from then on it accepts only
+    commands and updates that carry ``token`` (each lease counts its own sequence numbers), and
+    its telemetry names the owner and the lease's epoch. Only ground stations may put leases and
+    only the vehicle may read them (channels.access), so the token stays between the two."""
+
+    owner: Id  # the ground station's id: its liveliness token is alive/offboard/<owner>
+    token: Annotated[int, msgspec.Meta(ge=1, le=2**62)]
+    take_over: bool = False
     schema: Schema = SCHEMA
 
 
@@ -71,6 +89,7 @@ class StateUpdate(msgspec.Struct, frozen=True, tag="update"):
     theta: Angle
     psi: Angle
     stationary: bool = False  # mocap sees a stationary hover: the vehicle may calibrate (Sec. V-B)
+    lease: LeaseToken = 0  # the owner's lease (see Command)
     schema: Schema = SCHEMA
 
 
@@ -193,12 +212,14 @@ class Telemetry(msgspec.Struct, frozen=True, tag="telemetry"):
     transitions: list[Transition] = []  # most recent transitions, newest last
     schema: Schema = SCHEMA
     # last command's publish-to-accepted latency (the firmware latched it on arrival), ms; inf
-    # while none has been accepted (as cmd_age). A field added with a default: old and new peers
-    # decode each other (the schema is unchanged)
+    # while none has been accepted (as cmd_age)
     cmd_accept_ms: float = float("inf")
+    owner: str = ""  # the ground station that owns the vehicle ("" none yet)
+    lease_epoch: int = 0  # counts the leases granted since power-on
+    foreign: int = 0  # commands and updates refused: not from the owner's lease
 
 
-Message = Command | StateUpdate | MocapPose | Truth | Telemetry | TruthBatch | MocapBatch
+Message = Command | Lease | StateUpdate | MocapPose | Truth | Telemetry | TruthBatch | MocapBatch
 
 
 def finite(msg: msgspec.Struct) -> bool:

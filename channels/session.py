@@ -30,6 +30,7 @@ from typing import Any
 import zenoh
 
 from channels.args import DEFAULT_ENDPOINT as LOOPBACK_ROUTER
+from channels.credentials import Credential, Store
 
 MODES = ("client", "peer", "router")
 
@@ -67,6 +68,7 @@ def make_config(
     scouting: bool = False,
     config_file: str | None = None,
     timeout_ms: int | None = None,
+    credential: Credential | None = None,
 ) -> zenoh.Config:
     """The :class:`zenoh.Config` that :func:`open_session` opens.
 
@@ -74,7 +76,8 @@ def make_config(
     zenoh's defaults. Then ``mode`` is set, ``connect``/``listen`` replace the file's when not
     None, and multicast scouting is off unless ``scouting=True``. Without a config file, a peer or
     router with no ``listen`` binds to loopback only, and every mode gets a fast reconnect. A
-    client waits ``timeout_ms`` (default :data:`CONNECT_TIMEOUT_MS`) for its router.
+    client waits ``timeout_ms`` (default :data:`CONNECT_TIMEOUT_MS`) for its router. A
+    ``credential`` (channels.credentials) authenticates the session to the router.
     """
     if mode not in MODES:
         raise ValueError(f"invalid mode {mode!r}: expected one of {MODES}")
@@ -106,6 +109,9 @@ def make_config(
         _set(config, "connect/retry", RECONNECT_RETRY)
     if mode == "client":
         _set(config, "connect/timeout_ms", CONNECT_TIMEOUT_MS if timeout_ms is None else timeout_ms)
+    if credential is not None:
+        _set(config, "transport/auth/usrpwd/user", credential.user)
+        _set(config, "transport/auth/usrpwd/password", credential.password)
     return config
 
 
@@ -117,21 +123,54 @@ def open_session(
     timeout_ms: int | None = None,
     scouting: bool = False,
     config_file: str | None = None,
+    credential: Credential | None = None,
 ) -> zenoh.Session:
     """Open a Zenoh session (a client by default; see :func:`make_config`).
 
-    A client raises ``zenoh.ZError`` if no router answers on ``connect`` within ``timeout_ms``.
+    A client raises ``zenoh.ZError`` if no router answers on ``connect`` within ``timeout_ms``,
+    or if the router refuses its credential.
     """
-    return zenoh.open(make_config(mode, connect, listen, scouting, config_file, timeout_ms))
+    cfg = make_config(mode, connect, listen, scouting, config_file, timeout_ms, credential)
+    return zenoh.open(cfg)
 
 
-def router_config(listen: list[str] | str, connect: list[str] | str | None = None) -> zenoh.Config:
+def router_config(
+    listen: list[str] | str,
+    connect: list[str] | str | None = None,
+    store: Store | None = None,
+) -> zenoh.Config:
     """Config of an in-process router listening on ``listen`` and, if ``connect`` is given,
     linking to the routers there (a multi-host mesh: each host's processes use their own router,
-    and the routers carry the traffic between hosts)."""
-    return make_config(
-        "router", connect=None if not connect else _endpoints(connect), listen=_endpoints(listen)
-    )
+    and the routers carry the traffic between hosts).
+
+    With a credential ``store`` the router admits only its users (user/password authentication)
+    and enforces their roles' access control (channels.access); a linked router authenticates as
+    the store's ``router`` user."""
+    listen, connect = _endpoints(listen), _endpoints(connect) if connect else []
+    cfg = make_config("router", connect=connect or None, listen=listen)
+    if store is not None:
+        from channels.access import router_acl
+
+        peer = store.users["router"]
+        _set(cfg, "transport/auth/usrpwd/dictionary_file", str(store.dictionary))
+        _set(cfg, "transport/auth/usrpwd/user", peer.user)
+        _set(cfg, "transport/auth/usrpwd/password", peer.password)
+        # the router a link is opened to authenticates nobody back: it is known by its id,
+        # which only holders of the router password can compute from its endpoint
+        _set(cfg, "id", router_id(peer.password, listen[0]))
+        linked = [router_id(peer.password, ep) for ep in connect]
+        _set(cfg, "access_control", router_acl(store, linked))
+    return cfg
+
+
+def router_id(secret: str, endpoint: str) -> str:
+    """The Zenoh id of the arena's router listening on ``endpoint``: 16 hex digits derived from
+    the router user's password (no leading zero, as Zenoh asks)."""
+    import hashlib
+    import hmac
+
+    digest = hmac.new(secret.encode(), endpoint.encode(), hashlib.sha256).hexdigest()
+    return "1" + digest[:15]
 
 
 def run_router(
@@ -141,6 +180,7 @@ def run_router(
     connect: list[str] | str | None = None,
     ready: Callable[[], object] | None = None,
     config_file: str | None = None,
+    store: Store | None = None,
 ) -> None:
     """Run a Zenoh router until stopped.
 
@@ -157,7 +197,7 @@ def run_router(
             previous[sig] = signal.signal(sig, lambda *_: stop.set())
     try:
         if config_file is None:
-            session = zenoh.open(router_config(listen, connect))
+            session = zenoh.open(router_config(listen, connect, store))
         else:
             session = open_session(
                 "router",
@@ -178,7 +218,7 @@ def run_router(
 
 
 def start_router_thread(
-    listen: list[str] | str, timeout: float = 10.0
+    listen: list[str] | str, timeout: float = 10.0, store: Store | None = None
 ) -> tuple[threading.Thread, threading.Event]:
     """Start :func:`run_router` in a daemon thread; return (thread, stop) once it listens."""
     stop, ready = threading.Event(), threading.Event()
@@ -186,7 +226,7 @@ def start_router_thread(
 
     def target() -> None:
         try:
-            run_router(listen, stop, ready=ready.set)
+            run_router(listen, stop, ready=ready.set, store=store)
         except BaseException as exc:  # reported to the caller below
             errors.append(exc)
             ready.set()

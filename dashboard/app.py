@@ -299,8 +299,11 @@ class Dashboard:
                 self._stop.wait(delay)
 
 
-def open_dashboard_session(connect: str | None, timeout: float = 30.0) -> zenoh.Session:
-    """A client session to the arena's router at ``connect``; waits for a router to appear."""
+def open_dashboard_session(
+    connect: str | None, credential=None, timeout: float = 30.0
+) -> zenoh.Session:
+    """A client session to the arena's router at ``connect`` (as ``credential``, an operator's);
+    waits for a router to appear."""
     from channels import session as zs
 
     endpoint = connect or zs.LOOPBACK_ROUTER
@@ -308,7 +311,9 @@ def open_dashboard_session(connect: str | None, timeout: float = 30.0) -> zenoh.
     warned = False
     while True:
         try:
-            return zs.open_session("client", connect=[endpoint], timeout_ms=1000)
+            return zs.open_session(
+                "client", connect=[endpoint], timeout_ms=1000, credential=credential
+            )
         except zenoh.ZError as exc:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"no Zenoh router answers on {endpoint}: {exc}") from None

@@ -10,7 +10,7 @@ import signal
 import sys
 import threading
 
-from channels.args import UsageError, arena_name
+from channels.args import UsageError, add_access_options, arena_name, credential
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 
@@ -32,6 +32,7 @@ def register(subparsers) -> None:
     p.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080; 0 = any)")
     p.add_argument("--arena", default="fma", help="arena name (default fma)")
     p.add_argument("--rate", type=float, default=30.0, help="scene update rate, Hz (default 30)")
+    add_access_options(p)
     p.set_defaults(func=run)
 
 
@@ -51,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from dashboard.app import Dashboard, open_dashboard_session
 
     try:
-        session = open_dashboard_session(args.connect)
+        session = open_dashboard_session(args.connect, credential(args, "operator"))
     except RuntimeError as exc:
         print(f"arena dashboard: error: {exc}", file=sys.stderr)
         return 1

@@ -141,6 +141,17 @@ class Subjects:
         return i
 
 
+def claimed(combo: tuple, claims: dict, fleet: Subjects, t_rx: float) -> tuple[str, str] | None:
+    """(vehicle id, source) when another source published one of ``combo``'s vehicles within
+    TRUTH_TIMEOUT: one vehicle's truth from two processes (a clone) is refused."""
+    for vid in combo[1]:
+        old = claims.get(vid)
+        i = fleet.index.get(vid)
+        if old is not None and old[0] != combo[0] and t_rx - fleet.t_rx[i] <= TRUTH_TIMEOUT:
+            return vid, old[0]
+    return None
+
+
 def run(
     connect,
     arena: str = "fma",
@@ -149,6 +160,7 @@ def run(
     listen=None,
     log=sys.stderr,
     model=None,
+    credential=None,
 ) -> int:
     """Serve poses until stopped. ``model`` (a vehicle.config.Vehicle, `arena mocap
     --model`) sets the measurement noise, as the simulator takes it from a campaign's [vehicle];
@@ -156,7 +168,7 @@ def run(
     fleet = Subjects(model=model)
     measure_all(fleet.ms, fleet.mp, fleet.pos, fleet.quat, fleet.have, fleet.out, fleet.seen)
     realtime(rt_priority() // 2)  # as the vehicles' Zenoh threads
-    session = zs.open_session(connect=connect, listen=listen)
+    session = zs.open_session(connect=connect, listen=listen, credential=credential)
     # Truth arrives through a callback on Zenoh's network thread, which notes the arrival time
     # (for ClockMap) and queues the bytes for the frame loop: a channel handler would give only
     # the time the loop drains it, up to a whole frame later and phase-locked to the loop.
@@ -164,14 +176,21 @@ def run(
     mono = time.monotonic
 
     def _on_truth(sample) -> None:
-        inbox.append((mono(), sample.payload.to_bytes()))
+        inbox.append((mono(), sample.key_expr, sample.payload.to_bytes()))
 
     sub = zs.callback_subscriber(session, keys.batch(arena, "*", "truth"), _on_truth)
     batch_pub = zs.stream_publisher(session, keys.batch(arena, keys.MOCAP_SOURCE, "mocap"))
     pubs: dict[str, object] = {}  # per-vehicle pose publishers
     listened: set[int] = set()  # vehicles whose per-vehicle pose key has a subscriber
-    slots: dict[tuple, np.ndarray] = {}  # a batch's ids -> their fleet slots
-    clocks: dict[tuple, ClockMap] = {}  # a batch's ids -> its publisher's clock
+    slots: dict[tuple, np.ndarray] = {}  # (source, ids) of a batch -> their fleet slots
+    clocks: dict[tuple, ClockMap] = {}  # (source, ids) -> its publisher's clock
+    claims: dict[str, tuple] = {}  # a vehicle id -> the (source, ids) that publishes its truth
+    refused: set[tuple] = set()  # sources refused (another publishes their ids), reported once
+    if zs.alive_keys(session, keys.alive(arena, "mocap", "*"), 2.0):
+        sub.undeclare()
+        session.close()
+        print(f"arena mocap: error: a mocap service is already alive in arena {arena}", file=log)
+        return 2
     faults = fault_board.FaultBoard(session, arena, serve=True)
     token = zs.declare_alive(session, keys.alive(arena, "mocap", "mocap"))
 
@@ -187,7 +206,7 @@ def run(
     freeze_gc()
     pacer = Pacer(1.0 / rate_hz)
     t_start = pacer.t0
-    rejected = frames = 0
+    rejected = frames = duplicates = 0
     crashed = apply_faults()
     popleft = inbox.popleft
     print(
@@ -202,24 +221,42 @@ def run(
             # truth in (latest per vehicle): one batch per vehicle process
             grew = False
             while inbox:
-                t_rx, payload = popleft()
+                t_rx, key, payload = popleft()
                 try:
                     tb = msg.decode(payload, msg.TruthBatch)
                 except msg.RejectedMessage:
                     rejected += 1
                     continue
-                ids = tuple(tb.ids)
-                idx = slots.get(ids)
+                combo = (str(key), tuple(tb.ids))
+                idx = slots.get(combo)
                 if idx is None:
+                    other = claimed(combo, claims, fleet, t_rx)
+                    if other:
+                        duplicates += 1
+                        if combo not in refused:
+                            refused.add(combo)
+                            print(
+                                f"arena mocap: refusing the truth of {other[0]} from "
+                                f"{combo[0]}: {other[1]} publishes it",
+                                file=log,
+                                flush=True,
+                            )
+                        continue
                     n0 = len(fleet.ids)
-                    idx = slots[ids] = np.array([fleet.slot(v) for v in ids], dtype=np.intp)
-                    clocks[ids] = ClockMap()
+                    idx = slots[combo] = np.array([fleet.slot(v) for v in combo[1]], np.intp)
+                    clocks[combo] = ClockMap()
+                    for vid in combo[1]:  # a source that published these ids before re-checks
+                        old = claims.get(vid)
+                        if old is not None and old != combo:
+                            slots.pop(old, None)
+                        claims[vid] = combo
+                    refused.discard(combo)
                     grew |= len(fleet.ids) > n0
                 rows = np.array(tb.rows)
                 fleet.pos[idx] = rows[:, 0:3]
                 fleet.quat[idx] = rows[:, 3:7]
                 fleet.t_rx[idx] = t_rx
-                fleet.t_cap[idx] = tb.t + clocks[ids].update(t_rx, tb.t)
+                fleet.t_cap[idx] = tb.t + clocks[combo].update(t_rx, tb.t)
             # faults: every frame (a poll costs ~1 us), so a change acts at the next frame
             if faults.poll() or grew:
                 crashed = apply_faults()
@@ -279,7 +316,8 @@ def run(
         faults.close()
         session.close()
         print(
-            f"arena mocap: stopped, {frames} frames, {rejected} truths rejected",
+            f"arena mocap: stopped, {frames} frames, {rejected} truths rejected, "
+            f"{duplicates} from a second source",
             file=log,
             flush=True,
         )

@@ -1,13 +1,18 @@
-"""Shared set-up for the model tests.
+"""Shared set-up for the tests.
 
 Numba cache: vehicle.jit keeps the compiled kernels in a directory keyed by a digest of the model
 sources, so a test never runs a stale kernel after an edit to a function it calls (see its
 docstring).
+
+Credentials: every test run has a state directory of its own (ARENA_STATE_DIR, inherited by the
+processes tests start), so no test reads or writes the user's.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 
 import numpy as np
 import pytest
@@ -86,6 +91,23 @@ def emergency_flight(
         onboard.cycle_all(fw, fp, ps, pp, k * dt)
         record(k + 1)
     return out, fw, fp, ps, pp
+
+
+@pytest.fixture(scope="session", autouse=True)
+def private_state_dir():
+    """The run's own state directory for credentials (channels.credentials)."""
+    from channels.credentials import STATE_ENV
+
+    before = os.environ.get(STATE_ENV)
+    with tempfile.TemporaryDirectory(prefix="arena-test-state-") as d:
+        os.environ[STATE_ENV] = d
+        try:
+            yield d
+        finally:
+            if before is None:
+                os.environ.pop(STATE_ENV, None)
+            else:
+                os.environ[STATE_ENV] = before
 
 
 @pytest.fixture(scope="session")

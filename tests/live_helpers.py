@@ -6,12 +6,17 @@ it needs with a deadline (:func:`wait_for`, :meth:`LiveArena.wait`). A stretch o
 needs (a settled hover, a lap, a window in which nothing may happen) is measured on the vehicles'
 own clocks, the ``t`` of their telemetry (:meth:`LiveArena.run_on`, :meth:`LiveArena.holds`), so a
 loaded host makes the test wait longer, never see less flight. The deadlines only bound a hang.
+
+Security. The arena is secure, as by default: each test has its own state directory
+(credentials), every process finds its credential there, and the test's own sessions are users
+of the roles they need (an operator to watch and inject faults; a key's writer to put on it).
 """
 
 from __future__ import annotations
 
 import math
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -21,7 +26,7 @@ from pathlib import Path
 import zenoh
 
 from arena.launcher import ARENA, wait_port
-from channels import keys
+from channels import credentials, keys
 from channels import messages as msg
 from channels import session as zs
 
@@ -52,13 +57,25 @@ def free_port() -> int:
 class LiveArena:
     """Start `arena ...` processes in their own process groups; :meth:`close` kills them all."""
 
-    def __init__(self, tmp: Path, arena: str = "fma", port: int | None = None):
+    def __init__(
+        self,
+        tmp: Path,
+        arena: str = "fma",
+        port: int | None = None,
+        hosts: list[list[str]] = (),
+        insecure: bool = False,
+    ):
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.arena = arena
         self.tmp = Path(tmp)
+        self.insecure = insecure
+        self.state = self.tmp / "state"
+        self.store = None if insecure else credentials.ensure(self.state, hosts)
+        self.env = {**os.environ, credentials.STATE_ENV: str(self.state)}
         self.procs: dict[str, subprocess.Popen] = {}
         self.session = None
+        self.sessions: dict[str, zenoh.Session] = {}  # by user, for put()
         self._tel = self._truth = None
         self.tel: dict[str, msg.Telemetry] = {}
         self.tel_history: dict[str, list[msg.Telemetry]] = {}
@@ -69,9 +86,16 @@ class LiveArena:
         argv = [*ARENA, *args]
         if connect:
             argv += ["--connect", self.endpoint, "--arena", self.arena]
+        if self.insecure:
+            argv += ["--insecure"]
         log = open(self.tmp / f"{name}.log", "ab")
         p = subprocess.Popen(
-            argv, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+            argv,
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=self.env,
         )
         log.close()
         self.procs[name] = p
@@ -89,6 +113,12 @@ class LiveArena:
         offboard_args: tuple = (),
         truth: bool = True,
     ) -> list[str]:
+        if self.store is not None and per_process > 1:  # their hosts' users, before the router
+            hosts = [
+                [f"v{j + 1:02d}" for j in range(i, min(i + per_process, n))]
+                for i in range(0, n, per_process)
+            ]
+            self.store = credentials.ensure(self.state, hosts)
         self.start_router()
         self.start("mocap", "mocap")
         self.start("offboard", "offboard", "--mission", mission, *offboard_args)
@@ -125,12 +155,14 @@ class LiveArena:
         return "\n".join(f"--- {n} ---\n{self.log(n)}" for n in self.procs)
 
     def close(self) -> None:
-        if self.session is not None:
-            try:
-                self.session.close()
-            except Exception:
-                pass
-            self.session = None
+        for s in [self.session, *self.sessions.values()]:
+            if s is not None:
+                try:
+                    s.close()
+                except Exception:
+                    pass
+        self.session = None
+        self.sessions = {}
         for p in self.procs.values():
             if p.poll() is None:
                 try:
@@ -156,7 +188,7 @@ class LiveArena:
     def observe(self, truth: bool = True) -> None:
         """Subscribe to every vehicle's telemetry (and truth, unless truth=False: a benchmark
         should not spend the CPU it measures on decoding 200 Hz poses)."""
-        self.session = zs.open_session(connect=[self.endpoint])
+        self.session = self.session_as("operator")
         self._tel = self.session.declare_subscriber(
             keys.telemetry(self.arena, "*"), zenoh.handlers.FifoChannel(100_000)
         )
@@ -251,8 +283,58 @@ class LiveArena:
             for i in ids
         )
 
+    def credential(self, role: str, ids: list[str] | None = None):
+        return None if self.store is None else self.store.for_role(role, self.arena, ids)
+
+    def session_as(self, role: str, ids: list[str] | None = None) -> zenoh.Session:
+        """A new client session of this test, as a user of ``role`` (closed by :meth:`close`)."""
+        cred = self.credential(role, ids)
+        s = zs.open_session(connect=[self.endpoint], credential=cred)
+        self.sessions[f"{role}-{len(self.sessions)}"] = s
+        return s
+
+    def writer(self, key: str) -> zenoh.Session:
+        """A session of the role that may put on ``key`` (what the key's real writer is)."""
+        parts = str(key).split("/")
+        if parts[2] == "vehicle" and parts[4] in ("telemetry", "truth"):
+            role, ids = "vehicle", [parts[3]]
+        elif parts[2] == "vehicle":
+            role, ids = "ground", None
+        elif parts[2] == "mocap" or parts[3:] == [keys.MOCAP_SOURCE, "mocap"]:
+            role, ids = "mocap", None
+        elif parts[2] == "batch":
+            role, ids = "vehicle", [parts[3]]
+        else:
+            role, ids = "operator", None
+        name = f"writer-{role}-{ids}"
+        if name not in self.sessions:
+            self.sessions[name] = zs.open_session(
+                connect=[self.endpoint], credential=self.credential(role, ids)
+            )
+        return self.sessions[name]
+
     def put(self, key: str, payload: bytes) -> None:
-        self.session.put(key, payload)
+        """Put on ``key`` as its writer's role would (the router's access control lets it)."""
+        self.writer(key).put(key, payload)
+
+    def take_lease(self, vid: str, owner: str = "test", take_over: bool = False) -> int:
+        """Become vid's owner as a ground station would: alive as ``owner``, a lease request
+        until vid's telemetry names us; the lease's token, for commands and updates."""
+        s = self.writer(keys.lease(self.arena, vid))
+        name = f"alive-{owner}"
+        if name not in self.sessions:
+            self.sessions[name] = s.liveliness().declare_token(
+                keys.alive(self.arena, "offboard", owner)
+            )
+        token = secrets.randbelow(2**62 - 1) + 1
+        req = msg.encode(msg.Lease(owner=owner, token=token, take_over=take_over))
+
+        def granted() -> bool:
+            s.put(keys.lease(self.arena, vid), req)
+            return vid in self.tel and self.tel[vid].owner == owner
+
+        self.wait(granted, 10.0, f"{vid}'s lease for {owner}", poll=0.1)
+        return token
 
 
 def speed(tr: msg.Truth) -> float:

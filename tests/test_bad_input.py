@@ -233,7 +233,7 @@ def test_truncated_payload_is_rejected(cut):
         msg.decode(raw[:cut], msg.Command)
 
 
-@pytest.mark.parametrize("schema", [0, 2, 99])
+@pytest.mark.parametrize("schema", [0, msg.SCHEMA + 1, 99])
 def test_wrong_schema_is_rejected(schema):
     for good in (GOOD_CMD, GOOD_UPD):
         other = msgspec.structs.replace(good, schema=schema)

@@ -35,12 +35,11 @@ def vehicle(tmp_path):
         a.close()
 
 
-def _send(pub, seq: int) -> None:
-    pub.put(
-        msg.encode(
-            msg.Command(seq=seq, c=0.0, p=0.0, q=0.0, r=0.0, mocap_ok=True, sent_ns=time.time_ns())
-        )
+def _send(pub, seq: int, lease: int) -> None:
+    cmd = msg.Command(
+        seq=seq, c=0.0, p=0.0, q=0.0, r=0.0, mocap_ok=True, sent_ns=time.time_ns(), lease=lease
     )
+    pub.put(msg.encode(cmd))
 
 
 @pytest.mark.live
@@ -51,17 +50,18 @@ def test_one_command_accepted_then_used_both_latencies_reported(vehicle) -> None
     a = vehicle
     tel0 = a.tel["v01"]
     assert math.isinf(tel0.cmd_accept_ms) and math.isnan(tel0.cmd_latency_ms)  # none yet
-    pub = zs.command_publisher(a.session, keys.cmd(ARENA, "v01"))
+    lease = a.take_lease("v01")  # the test is the vehicle's ground station
+    pub = zs.command_publisher(a.writer(keys.cmd(ARENA, "v01")), keys.cmd(ARENA, "v01"))
     assert zs.wait_matching(pub, 10.0)
-    seq = int(time.time() * 1000)
-    _send(pub, seq)
+    seq = 1
+    _send(pub, seq, lease)
     a.wait(lambda: math.isfinite(a.tel["v01"].cmd_latency_ms), 10.0, "the command's latencies")
     t = a.tel["v01"]
     assert 0.0 < t.cmd_accept_ms <= t.cmd_latency_ms, (t.cmd_accept_ms, t.cmd_latency_ms)
     assert t.stale_cmd == 0 and t.rejected_cmd == 0
     first = (t.cmd_accept_ms, t.cmd_latency_ms)
 
-    _send(pub, seq)  # a replay: ignored and counted, the reported latencies stay those of seq
+    _send(pub, seq, lease)  # a replay: ignored and counted, the latencies stay those of seq
     a.wait(lambda: a.tel["v01"].stale_cmd == 1, 10.0, "the replay counted")
     t = a.tel["v01"]
     assert (t.cmd_accept_ms, t.cmd_latency_ms) == first
@@ -72,7 +72,7 @@ def test_one_command_accepted_then_used_both_latencies_reported(vehicle) -> None
 @pytest.mark.live
 def test_garbage_on_the_command_key_is_counted_in_the_callback(vehicle) -> None:
     a = vehicle
-    pub = a.session.declare_publisher(keys.cmd(ARENA, "v01"))
+    pub = a.writer(keys.cmd(ARENA, "v01")).declare_publisher(keys.cmd(ARENA, "v01"))
     assert zs.wait_matching(pub, 10.0)
     for payload in (b"", b"\xc1", b"not msgpack"):
         pub.put(payload)
@@ -90,6 +90,7 @@ def test_commands_of_vehicles_taking_off_together_are_spread_over_the_ticks() ->
     t0 = 10.0
     tracks = [g.add(f"v{i + 1:02d}", t0) for i in range(50)]
     for tr in tracks:
+        g.heard(tr.vid, "idle", "none", t0, owner=g.owner)  # ours
         g.take_off(tr, t0)
     per_tick, first, count = [], {}, {tr.vid: 0 for tr in tracks}
     for k in range(500):  # 1 s of 2 ms ticks
@@ -114,6 +115,7 @@ def test_a_ground_station_stall_keeps_each_vehicle_on_its_own_phase() -> None:
     t0 = 10.0
     tracks = [g.add(f"v{i + 1:02d}", t0) for i in range(2)]
     for tr in tracks:
+        g.heard(tr.vid, "idle", "none", t0, owner=g.owner)  # ours
         g.take_off(tr, t0)
     period = float(g.op["period"][0])
     sent: dict[str, list[float]] = {tr.vid: [] for tr in tracks}

@@ -75,13 +75,13 @@ class Watcher:
     """The test's own view of the fleet (not the dashboard's): telemetry with its receive times
     and the vehicles' liveliness tokens."""
 
-    def __init__(self, endpoint: str):
+    def __init__(self, endpoint: str, credential=None):
         import zenoh
 
         from channels import keys
         from channels import session as zs
 
-        self.session = zs.open_session("client", connect=[endpoint])
+        self.session = zs.open_session("client", connect=[endpoint], credential=credential)
         self._inbox: deque[tuple[float, bytes]] = deque()
         # a callback, so each telemetry sample is stamped when Zenoh hands it over, whatever the
         # test's main thread is doing
@@ -251,7 +251,7 @@ def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
         for vid in ("v01", "v02"):
             arena.start(vid, "vehicle", "--id", vid)
         arena.start("dashboard", "dashboard", "--port", str(wport))
-        watcher = Watcher(arena.endpoint)
+        watcher = Watcher(arena.endpoint, arena.credential("observer"))
         watcher.wait(
             lambda: all(watcher.steady(v, "offboard", 0.5) for v in ("v01", "v02")),
             "both vehicles hovering under offboard control\n" + arena.logs(),

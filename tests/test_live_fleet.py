@@ -63,6 +63,7 @@ def test_fleet_takes_off_and_flies_circles(arena):
     out = subprocess.run(
         [*ARENA, "status", "--connect", arena.endpoint],
         cwd=ROOT,
+        env=arena.env,
         capture_output=True,
         text=True,
         timeout=30,
@@ -208,16 +209,16 @@ def test_bad_payloads_rejected_counted_nothing_crashes(arena):
             5.0,
             f"bad payload {i} ({payload[:24]!r} on {key.__name__}) counted in telemetry",
         )
-    # a well-formed command with an old sequence number is ignored and counted as stale
+    # a well-formed command from a ground credential that is not the vehicle's owner: refused
     arena.put(
         keys.cmd(arena.arena, "v01"),
-        msg.encode(msg.Command(seq=1, c=0.0, p=5.0, q=5.0, r=0.0, mocap_ok=True)),
+        msg.encode(msg.Command(seq=2**40, c=0.0, p=5.0, q=5.0, r=0.0, mocap_ok=True)),
     )
     n_bad = len(BAD) + len(BAD_UPDATES)
     arena.wait(
         lambda: (
             arena.tel["v01"].rejected_decode - before["v01"].rejected_decode >= n_bad
-            and arena.tel["v01"].stale_cmd > before["v01"].stale_cmd
+            and arena.tel["v01"].foreign > before["v01"].foreign
         ),
         5.0,
         "rejections counted in telemetry",
@@ -229,7 +230,7 @@ def test_bad_payloads_rejected_counted_nothing_crashes(arena):
     arena.run_on(ids, 1.0, "1 s of flight after the garbage")
     t = arena.tel["v01"]
     assert t.rejected_decode - before["v01"].rejected_decode == n_bad
-    assert t.stale_cmd - before["v01"].stale_cmd == 1
+    assert t.foreign - before["v01"].foreign == 1 and t.stale_cmd == before["v01"].stale_cmd
     assert arena.tel["v02"].rejected_decode == before["v02"].rejected_decode
     for v in ids:
         assert arena.tel[v].phase == "offboard" and arena.tel[v].z > 0.7
@@ -543,7 +544,7 @@ def test_arena_up_supervises_and_stops_everything(tmp_path, compiled):
     up = subprocess.Popen(
         [*ARENA, "up", "--vehicles", "2", "--router-port", str(a.port),
          "--mission", "hover", "--no-dashboard"],
-        cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+        cwd=ROOT, env=a.env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
     )  # fmt: skip
     log.close()
     ep = f"127.0.0.1:{a.port}"
@@ -626,7 +627,7 @@ def test_ground_stage_machine_takeoff_mission_data_loss_landing():
             frames[0] = (tr.index, t, -3.0, -3.0, state["z"], 1.0, 0.0, 0.0, 0.0)
             g.ingest(frames, 1, t, upd, due)
             if phase is not None:
-                g.heard("v01", phase, reason, t)
+                g.heard("v01", phase, reason, t, owner=g.owner)
             g.update_stages(t)
             cmds += [c.copy() for _, c in g.step_commands(t)]
             state["t"] += 0.005

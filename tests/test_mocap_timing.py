@@ -20,9 +20,8 @@ from live_helpers import LiveArena
 
 from channels import fault_board, faults, keys
 from channels import messages as msg
-from channels import session as zs
 
-ARENA = "timing"
+ARENA = "campaign-timing"  # one session may then both publish truth and inject faults
 IDS = ["v01", "v02"]
 WITNESS_DX = 0.25  # v02 flies this far from v01 in x: tells the two rows apart
 
@@ -35,7 +34,7 @@ def mocap(tmp_path) -> Iterator[tuple[LiveArena, zenoh.Session]]:
     try:
         a.start_router()
         a.start("mocap", "mocap")
-        session = zs.open_session(connect=[a.endpoint])
+        session = a.session_as("campaign")
         yield a, session
     finally:
         if session is not None:
@@ -305,7 +304,7 @@ def test_mocap_measures_with_the_model_noise(tmp_path, model, sigma) -> None:
     try:
         a.start_router()
         a.start("mocap", "mocap", *model)
-        session = zs.open_session(connect=[a.endpoint])
+        session = a.session_as("campaign")
         sub = _frames(session)
         with FakeVehicle(session, period=0.005):
             xs = []

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 
+from channels import credentials
 from tests.live_helpers import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -54,9 +55,10 @@ pytestmark = [
 PROBE = r"""
 import json, sys, time
 import zenoh
-from channels import keys, session
+from channels import credentials, keys, session
 from channels import messages as msg
-s = session.open_session("client", connect=[sys.argv[1]])
+c = credentials.load().for_role("observer", "fma")
+s = session.open_session("client", connect=[sys.argv[1]], credential=c)
 sub = s.declare_subscriber(keys.vehicle("fma", "*", "telemetry"), zenoh.handlers.FifoChannel(4096))
 while True:
     smp = sub.recv()
@@ -80,6 +82,10 @@ class Hosts:
         self.ip_gs, self.ip_air = "127.77.0.1", "127.77.0.2"
         self.tmp = tmp
         self.procs: list[subprocess.Popen] = []
+        # one state directory for both hosts (as a copy of it on each would be): the routers
+        # link as its `router` user, every process finds its own credential
+        self.state = credentials.ensure(tmp / "state").path
+        self.env = {**os.environ, credentials.STATE_ENV: str(self.state)}
 
     def sh(self, *cmd: str) -> None:
         subprocess.run(cmd, check=True, capture_output=True)
@@ -112,6 +118,7 @@ class Hosts:
             stderr=log,
             start_new_session=True,
             text=name == "probe",
+            env=self.env,
         )
         log.close()
         self.procs.append(p)

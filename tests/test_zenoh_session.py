@@ -331,7 +331,8 @@ def _arena_router(log, port: int, *connect: int) -> subprocess.Popen:
     """`arena router` listening on ``port``, linking to the routers on ``connect`` ports."""
     from arena.launcher import ARENA
 
-    argv = [*ARENA, "router", "--listen", f"tcp/127.0.0.1:{port}"]
+    # the linking of routers, not their access control (tests/test_access.py, test_multihost.py)
+    argv = [*ARENA, "router", "--listen", f"tcp/127.0.0.1:{port}", "--insecure"]
     for c in connect:
         argv += ["--connect", f"tcp/127.0.0.1:{c}"]
     with open(log, "wb") as f:

@@ -95,6 +95,8 @@ FIRMWARE_STATE = RecordSpec(
         Field("rejected_update", 0, "i8"),
         Field("stale_cmd", 0, "i8"),
         Field("stale_update", 0, "i8"),
+        Field("lease", 0, "i8", doc="the owner's lease its radio accepts (vehicle.host)"),
+        Field("foreign", 0, "i8", doc="commands and updates refused: not the owner's lease"),
         # outputs
         Field("f_cmd", 0.0, shape=(4,), doc="motor thrust commands, N"),
         Field("c_model", 0.0, doc="collective thrust the firmware believes it commands"),

@@ -8,6 +8,10 @@ Time is passed in; processes, sockets and clocks live in the process that hosts 
 Vehicles power on resting on the floor, idle, and calibrate their gyros for 2 s (Sec. V-B). A
 ``kill`` fault cuts a vehicle's power: the firmware stops and the plant falls with its motors
 spinning down; :func:`power_on` brings it back where it lies, with fresh firmware.
+
+A vehicle obeys only its owner: its radio accepts the commands and updates of one lease (the
+``lease`` token of FIRMWARE_STATE, :func:`grant`), refuses and counts all others (``foreign``),
+and starts with none. The lockstep simulator has a single ground station and no leases (0).
 """
 
 from __future__ import annotations
@@ -25,11 +29,13 @@ from vehicle.records import Field, RecordSpec
 from vehicle.rng import seed_state
 
 DT = hb.DT
+NO_OWNER = -1  # the lease of a vehicle no one owns: no command is accepted
 
 UPDATE_ROW = RecordSpec(
     "update_row",
     [
         Field("index", 0, "i8", doc="hosted vehicle"),
+        Field("lease", 0, "i8"),
         Field("seq", 0, "i8"),
         Field("x"),
         Field("y"),
@@ -67,6 +73,7 @@ TELEMETRY_ROW = RecordSpec(
         Field("stale_cmd", 0, "i8"),
         Field("n_transitions", 0, "i8"),
         Field("calibrated", False, "?", doc="the power-on calibration is over"),
+        Field("foreign", 0, "i8", doc="commands and updates refused: not the owner's lease"),
     ],
 )
 """The numbers of one vehicle's telemetry, read from its firmware record in one compiled call."""
@@ -82,6 +89,9 @@ def step_hosted(fw, fp, ps, pp, alive, t, upds, n_upd) -> None:
     for j in range(n_upd):
         u = upds[j]
         i = u.index
+        if u.lease != fw[i].lease:
+            fw[i].foreign += 1
+            continue
         firmware.receive_update(
             fw[i], fp[i], u.seq, u.x, u.y, u.z, u.vx, u.vy, u.vz, u.phi, u.theta, u.psi,
             u.stationary, t,
@@ -94,9 +104,20 @@ def step_hosted(fw, fp, ps, pp, alive, t, upds, n_upd) -> None:
 
 
 @jit
-def accept_command(fw, fp, i, seq, c, p, q, r, mocap_ok, t) -> bool:
-    """firmware.receive_command for hosted vehicle i, called on a command's arrival."""
+def accept_command(fw, fp, i, lease, seq, c, p, q, r, mocap_ok, t) -> bool:
+    """firmware.receive_command for hosted vehicle i, called on a command's arrival, if the
+    command belongs to its owner's lease."""
+    if lease != fw[i].lease:
+        fw[i].foreign += 1
+        return False
     return firmware.receive_command(fw[i], fp[i], seq, c, p, q, r, mocap_ok, t)
+
+
+def grant(fw: np.ndarray, i: int, token: int) -> None:
+    """Vehicle i obeys the lease ``token`` from now on, and its sequence numbers start afresh."""
+    fw["lease"][i] = token
+    fw["cmd_seq"][i] = -1
+    fw["upd_seq"][i] = -1
 
 
 @jit
@@ -123,6 +144,7 @@ def pack_telemetry(fw, i, t, out) -> None:
     o.stale_cmd = r.stale_cmd
     o.n_transitions = r.n_transitions
     o.calibrated = r.poweron_cal_done
+    o.foreign = r.foreign
 
 
 @jit
@@ -155,6 +177,7 @@ def new_fleet(
     pp = plant.PLANT_PARAMS.new(k, **plant_params)
     for i, d in enumerate(draws or []):
         set_plant(pp[i], d.model, np.zeros(3), d.gamma)
+    fw["lease"] = NO_OWNER
     ps = plant.hover_state(k, 0.0)
     ps["on_floor"] = True
     for i, ((x, y), seed) in enumerate(zip(pads, seeds, strict=True)):
@@ -174,8 +197,10 @@ def power_on(fw: np.ndarray, ps: np.ndarray, pp: np.ndarray, i: int, t: float) -
     back before it landed, it is put down there), level at its heading, at rest, and with fresh
     firmware whose power-on calibration starts now (calibration.accumulate times it from cal_t0).
     Its gyro bias is cleared until that calibration ends, as at the first power-on."""
+    lease = int(fw["lease"][i])
     fresh, _ = firmware.new(1)
     fw[i] = fresh[0]
+    fw["lease"][i] = lease  # the radio keeps its pairing
     fw["cal_t0"][i] = t
     r = ps[i]
     qw, qx, qy, qz = (float(q) for q in r["quat"])
@@ -194,6 +219,6 @@ def warm_up() -> None:
     fw, fp, ps, pp = new_fleet([(0.0, 0.0)], [1])
     upds = UPDATE_ROW.new(1)
     step_hosted(fw, fp, ps, pp, np.ones(1, np.bool_), 0.0, upds, 1)
-    accept_command(fw, fp, 0, 0, 0.0, 0.0, 0.0, 0.0, False, 0.0)
+    accept_command(fw, fp, 0, 0, 0, 0.0, 0.0, 0.0, 0.0, False, 0.0)
     pack_truth(ps, np.zeros((1, TRUTH_COLS)))
     pack_telemetry(fw, 0, 0.0, TELEMETRY_ROW.new(1))

@@ -21,7 +21,7 @@ from pathlib import Path
 import msgspec
 
 from arena.atomic import atomic_write
-from channels.args import UsageError
+from channels.args import UsageError, add_access_options
 
 OUTPUTS = ("trials.csv", "summary.json", "comparison.md", "fig5.png")
 
@@ -65,6 +65,7 @@ def register(sub) -> None:
         help="also fly every trial on the paper's ideal vehicle (as ideal_too = true)",
     )
     r.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    add_access_options(r)
     r.set_defaults(func=run_command)
 
 
@@ -200,7 +201,9 @@ def _run_live(args, c, connect, t_start: float) -> int:
         n = sum(c.trials_of(k) for k in c.case) * (2 if ideal_too else 1)
         bar = ProgressBar(f"{c.name} (live): {n} trials", c.duration)
     try:
-        result = live.run(c, ideal_too, connect, bar)
+        result = live.run(
+            c, ideal_too, connect, bar, state_dir=args.state_dir, insecure=args.insecure
+        )
     except live.LiveError as exc:
         print(f"arena campaign: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1

@@ -21,6 +21,7 @@ router is shared; without it the campaign starts its own on a free loopback port
 from __future__ import annotations
 
 import math
+import os
 import re
 import secrets
 import signal
@@ -96,11 +97,16 @@ def run(
     log=sys.stderr,
     max_parallel: int = MAX_PARALLEL,
     on_processes: Callable[[list[int]], None] | None = None,
+    state_dir: str | None = None,
+    insecure: bool = False,
 ) -> LiveResult:
     """Fly every trial of ``c`` on live vehicles; ``connect`` None: spawn a private router.
 
     A trial the host disturbed (analysis.disturbed) is flown again, up to ``RETRIES`` times;
-    summary.json's ``live`` block lists the retries and any trial still disturbed."""
+    summary.json's ``live`` block lists the retries and any trial still disturbed. Every process
+    of the campaign is the user ``campaign`` of the state directory (channels.credentials), unless
+    ``insecure``."""
+    from channels import credentials
     from channels import session as zs
 
     notes = check_campaign(c)
@@ -111,6 +117,14 @@ def run(
     arena = f"campaign-{secrets.token_hex(3)}"
     logdir = Path(tempfile.mkdtemp(prefix=f"arena-{arena}-"))
     procs = Children(logdir, grace=3.0)
+    cred, env, secure = None, None, ["--insecure"] if insecure else []
+    if not insecure:
+        try:
+            store = credentials.ensure(state_dir)
+        except (credentials.CredentialError, OSError) as exc:
+            raise UsageError(f"credentials: {exc}") from None
+        cred = store.for_role("campaign", arena)
+        env = {**os.environ, credentials.STATE_ENV: str(store.path.resolve())}
     ground = session = None
     ok = False
     resyncs: dict[str, dict] = {}
@@ -135,11 +149,12 @@ def run(
         else:
             port = _free_port()
             endpoints = [f"tcp/127.0.0.1:{port}"]
-            procs.start(Child("router", arena_argv("router", "--listen", endpoints[0])))
+            router = arena_argv("router", "--listen", endpoints[0], *secure)
+            procs.start(Child("router", router, env=env))
             if not wait_port("127.0.0.1", port, 15.0):
                 raise LiveError("the router did not open its port\n" + procs.log("router"))
         try:
-            session = zs.open_session(connect=endpoints, timeout_ms=5000)
+            session = zs.open_session(connect=endpoints, timeout_ms=5000, credential=cred)
         except Exception as exc:  # zenoh.ZError: nobody answers there
             if connect:
                 raise UsageError(
@@ -151,7 +166,8 @@ def run(
         pos_noise, att_noise = mocap_noise(c)
         noise = ["--model", f"mocap_pos_noise={pos_noise!r}"]
         noise += ["--model", f"mocap_att_noise_deg={att_noise!r}"]
-        procs.start(Child("mocap", arena_argv("mocap", *noise, "--connect", ep, "--arena", arena)))
+        mocap = arena_argv("mocap", *noise, "--connect", ep, "--arena", arena, *secure)
+        procs.start(Child("mocap", mocap, env=env))
         ground = TrialGround(c, session, arena)
         todo = list(trials)
         for attempt in range(RETRIES + 1):
@@ -162,9 +178,9 @@ def run(
             again: list[Trial] = []
             for fl in flights:
                 spec = vehicles.write_spec(
-                    logdir / f"vehicles-{fl.index}.json", c, fl, endpoints, arena
+                    logdir / f"vehicles-{fl.index}.json", c, fl, endpoints, arena, insecure
                 )
-                child = procs.start(Child(f"vehicles-{fl.index}", vehicles.argv(spec)))
+                child = procs.start(Child(f"vehicles-{fl.index}", vehicles.argv(spec), env=env))
                 if on_processes is not None:
                     on_processes(procs.pids())
 

@@ -52,6 +52,7 @@ SIM_MOCAP_TIMEOUT = 0.02  # arena.offboard OFFBOARD_PARAMS.mocap_timeout, what t
 SIM_DETECTION_LAG = MOCAP_TIMEOUT - SIM_MOCAP_TIMEOUT
 READY_TIMEOUT = 60.0  # s for a flight's vehicles to start, calibrate, take off and line up
 LINGER = 0.3  # s after the last run stopped, for the last telemetry
+OWNER = "campaign"  # the campaign's ground station, owner of its vehicles (arena.ground)
 
 
 class LiveError(RuntimeError):
@@ -70,10 +71,11 @@ class TrialGround:
         self.truths = zs.queue_subscriber(session, keys.truth(arena, "*"), 200_000)
         self.poses = zs.queue_subscriber(session, keys.mocap(arena, "*"), 100_000)
         self.board = FaultBoard(session, arena, serve=False, fetch=False)
+        self.token = zs.declare_alive(session, keys.alive(arena, "offboard", OWNER))
         self.max_gap = 0.0  # s, the longest pause of the ground loop (scheduling)
 
     def close(self) -> None:
-        for h in (self.tels, self.truths, self.poses):
+        for h in (self.tels, self.truths, self.poses, self.token):
             try:
                 h.undeclare()
             except Exception:
@@ -150,7 +152,8 @@ class TrialGround:
             retakeoff=False,
             mocap_timeout=self.mocap_timeout,
         )
-        g = ground.Ground(spec, capacity=len(flight.lanes))
+        g = ground.Ground(spec, capacity=len(flight.lanes), owner=OWNER)
+        g.grounds_alive.add(OWNER)
         for lane in flight.lanes:
             lane.index = g.add(lane.vid, 1.0).index
             gp, op = g.gp[lane.index], g.op[lane.index]
@@ -167,6 +170,9 @@ class TrialGround:
             )
             lane.upd_pub = LinkedPublisher(
                 zs.data_publisher(self.session, keys.update(self.arena, lane.vid))
+            )
+            g.tracks[lane.vid].lease_pub = zs.data_publisher(
+                self.session, keys.lease(self.arena, lane.vid)
             )
             self._apply_links(lane)
         return g
@@ -215,11 +221,16 @@ class TrialGround:
                 g.ingest(frames, n, tg, upd, due)
                 for j in np.flatnonzero(due[:n]):
                     lane = flight.lanes[int(frames[j, 0])]
-                    u = update_message(int(g.ob["upd_seq"][lane.index]), upd[j].tolist())
-                    lane.upd_pub.put(msg.encode(u), now)
+                    if g.owned[lane.index]:
+                        seq = int(g.ob["upd_seq"][lane.index])
+                        u = update_message(seq, upd[j].tolist(), g.token)
+                        lane.upd_pub.put(msg.encode(u), now)
             if self.board.poll():
                 for lane in flight.lanes:
                     self._apply_links(lane)
+            if kstep % 10 == 0:
+                for tr, lease in g.lease_requests(tg):
+                    tr.lease_pub.put(msg.encode(lease))
             # ------------------------------------------------------------ stages
             g.update_stages(tg)
             if math.isnan(flight.T0):
@@ -244,9 +255,8 @@ class TrialGround:
             # ------------------------------------------------------------ commands out
             for tr, cm in g.step_commands(tg):
                 lane = by_id[tr.vid]
-                lane.cmd_pub.put(
-                    msg.encode(command_message(int(g.ob["cmd_seq"][tr.index]), cm)), now
-                )
+                cm_msg = command_message(int(g.ob["cmd_seq"][tr.index]), cm, g.token)
+                lane.cmd_pub.put(msg.encode(cm_msg), now)
             for lane in flight.lanes:
                 lane.cmd_pub.pump(now)
                 lane.upd_pub.pump(now)
@@ -265,7 +275,7 @@ class TrialGround:
                 elif now >= t_end:
                     break
         for lane in flight.lanes:
-            for pub in (lane.cmd_pub, lane.upd_pub):
+            for pub in (lane.cmd_pub, lane.upd_pub, g.tracks[lane.vid].lease_pub):
                 try:
                     pub.undeclare()
                 except Exception:
@@ -324,7 +334,7 @@ class TrialGround:
             lane.t_tel_rx = now
             lane.phase = tel.phase
             lane.steps, lane.late = tel.steps, tel.late_steps
-            g.heard(tel.id, tel.phase, tel.reason, tg)
+            g.heard(tel.id, tel.phase, tel.reason, tg, tel.owner, tel.lease_epoch)
             lane.tel.append(
                 (tel.t, now, PHASES.index(tel.phase) if tel.phase in PHASES else -1,
                  tel.x, tel.y, tel.z, tel.vx, tel.vy, tel.vz, tel.phi, tel.theta,

@@ -21,12 +21,15 @@ from vehicle.config import Vehicle, to_builtins
 from vehicle.errormodel import ErrorDraw
 
 
-def write_spec(path: Path, c: Campaign, flight: Flight, connect: list[str], arena: str) -> Path:
+def write_spec(
+    path: Path, c: Campaign, flight: Flight, connect: list[str], arena: str, insecure: bool
+) -> Path:
     """The flight's vehicles, for :func:`main`: ids, endpoints, firmware and each one's draw."""
     spec = {
         "ids": [lane.vid for lane in flight.lanes],
         "connect": connect,
         "arena": arena,
+        "insecure": insecure,
         "firmware_params": firmware_params(c),
         "draws": [
             {
@@ -47,8 +50,10 @@ def argv(path: Path) -> list[str]:
 
 def main(path: str) -> int:
     from arena import vehicle_process
+    from channels import credentials
 
     a = json.loads(Path(path).read_text())
+    cred = None if a["insecure"] else credentials.load().for_role("campaign", a["arena"])
     draws = [
         ErrorDraw(
             msgspec.convert(d["model"], Vehicle), np.array(d["gyro_bias"]), np.array(d["gamma"])
@@ -56,7 +61,12 @@ def main(path: str) -> int:
         for d in a["draws"]
     ]
     return vehicle_process.run(
-        a["ids"], a["connect"], a["arena"], firmware_params=a["firmware_params"], draws=draws
+        a["ids"],
+        a["connect"],
+        a["arena"],
+        firmware_params=a["firmware_params"],
+        draws=draws,
+        credential=cred,
     )
 
 
