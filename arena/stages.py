@@ -14,12 +14,25 @@ HOLD       (trial) holds it there until the trial is released
 MISSION    flies its mission: hover, circle or shuttle about its pad, or a trial's line
 LANDING    lands it with the regular controller (Sec. III: its data channel is silent)
 LANDED     motors to idle on the floor, still under offboard control
-GROUNDED   stops commanding it; takes it off again once it is heard, seen and idle
+GROUNDED   stops commanding it; takes it off again once it is heard, seen and on the floor with
+           its motors idle or off (its entry gate may have cut them while the data link was down)
 DONE       (trial) the trial is over: no more commands
+LOST       lost control: commands with the mocap-ok flag down, so its fail-safe takes over at once
+           (Sec. IV-C), until the fail-safe has landed it or cut its motors
+DOWN       stops commanding it; it stays down until it is powered on again (it reports its power-on
+           calibration), then WAIT
 =========  =======================================================================================
 
 A vehicle not heard for ``data_silence`` s has lost its data channel: it is landed with the
 regular controller, since the fail-safe could no longer rely on fresh onboard estimates (Sec. III).
+When its data link is back it takes off again, whether it idles or its own entry gate cut its
+motors on the floor meanwhile (its last update grew older than 2 s).
+
+A commanded vehicle that mocap sees outside the arena volume (closer than ``net_clearance`` to a
+net or the ceiling: a vehicle caught by a net is outside it), or moving faster than its task ever
+asks plus ``speed_margin``, has lost control (LOST): the regular controller evidently does not hold
+it, so the fail-safe takes over. No vehicle is taken off, or taken over in flight, outside the
+volume.
 A vehicle met already flying (a restarted ground station) is taken over where it is. After an
 emergency landing, once mocap sees it again, it takes off again. A trial (task TRIAL) flies one
 line and ends ``t_after`` s after it came to rest on the floor after its fault, or at ``t_end``.
@@ -39,7 +52,7 @@ from vehicle.jit import jit
 from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, IDLE, MOTORS_OFF, OFFBOARD
 from vehicle.records import Field, RecordSpec
 
-WAIT, TAKEOFF, TRANSIT, HOLD, MISSION, LANDING, LANDED, GROUNDED, DONE = range(9)
+WAIT, TAKEOFF, TRANSIT, HOLD, MISSION, LANDING, LANDED, GROUNDED, DONE, LOST, DOWN = range(11)
 STAGES = (
     "wait",
     "takeoff",
@@ -50,6 +63,8 @@ STAGES = (
     "landed",
     "grounded",
     "done",
+    "lost",
+    "down",
 )
 
 HOVER, CIRCLE, SHUTTLE, TRIAL = range(4)
@@ -78,6 +93,10 @@ GROUND_PARAMS = RecordSpec(
         Field("velocity", 0.0, shape=(3,), doc="TRIAL: the line's velocity, m/s"),
         Field("t_after", 1.0, doc="TRIAL: s at rest after the fault before it ends"),
         Field("t_end", math.inf, doc="TRIAL: it ends at this trial time at the latest, s"),
+        Field("arena_half", 5.0, doc="the nets hang at |x|, |y| = this, m (vehicle.plant)"),
+        Field("arena_height", 10.0, doc="the ceiling, m"),
+        Field("net_clearance", 0.1, doc="m: the arena volume ends this short of nets and ceiling"),
+        Field("speed_margin", 3.0, doc="m/s above the fastest its task asks: lost control"),
     ],
 )
 
@@ -93,6 +112,7 @@ GROUND_STATE = RecordSpec(
         Field("phase", NO_PHASE, "i8", doc="its phase as last reported"),
         Field("calibrating", False, "?", doc="it reported its power-on calibration running"),
         Field("landings", 0, "i8", doc="data-channel landings ordered"),
+        Field("losses", 0, "i8", doc="times it was found out of control (LOST)"),
         Field("t_rest", math.nan, doc="TRIAL: since when it rests on the floor, s"),
     ],
 )
@@ -100,20 +120,68 @@ GROUND_STATE = RecordSpec(
 
 @jit
 def commanding(stage: int) -> bool:
-    """The stages in which the vehicle is commanded: TAKEOFF through LANDED."""
-    return TAKEOFF <= stage <= LANDED
+    """The stages in which the vehicle is commanded: TAKEOFF through LANDED, and LOST."""
+    return TAKEOFF <= stage <= LANDED or stage == LOST
 
 
 @jit
 def command(gs, ob, op, mi, t: float, cmd) -> bool:
     """The command due now for a commanded vehicle (arena.offboard.command_due, ~60 Hz): fills
-    cmd = (c, p, q, r, mocap_ok) and returns True; on the floor (LANDED) the motors idle."""
+    cmd = (c, p, q, r, mocap_ok) and returns True; on the floor (LANDED) the motors idle; LOST:
+    the mocap-ok flag is down, so the firmware flies on its fail-safe (Sec. IV-C)."""
     if not commanding(gs.stage) or not offboard.command_due(ob, op, mi, t, cmd):
         return False
-    if gs.stage == LANDED:
+    if gs.stage == LANDED or gs.stage == LOST:
         for j in range(4):
             cmd[j] = 0.0
+    if gs.stage == LOST:
+        cmd[4] = 0.0
     return True
+
+
+@jit
+def asked_speed(gp, mi) -> float:
+    """The fastest the vehicle's task ever asks it to move, m/s: its climb, its descent, the
+    speed of its mission (a trial: its transit and its line), and that of the reference it flies
+    now."""
+    v = max(gp.takeoff_speed, gp.land_speed)
+    if gp.task == CIRCLE or gp.task == SHUTTLE:
+        v = max(v, gp.speed)
+    elif gp.task == TRIAL:
+        w = gp.velocity
+        v = max(v, gp.transit_speed, math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2]))
+    if mi.kind == missions.LINE:
+        v = max(v, math.sqrt(mi.v[0] * mi.v[0] + mi.v[1] * mi.v[1] + mi.v[2] * mi.v[2]))
+    elif mi.kind == missions.CIRCLE or mi.kind == missions.WAYPOINTS:
+        v = max(v, abs(mi.a[1]))
+    return v
+
+
+@jit
+def inside(gp, ob) -> bool:
+    """The vehicle's estimated position lies in the arena volume, ``net_clearance`` short of the
+    nets and the ceiling."""
+    lim = gp.arena_half - gp.net_clearance
+    return (
+        abs(ob.pos[0]) < lim
+        and abs(ob.pos[1]) < lim
+        and ob.pos[2] < gp.arena_height - gp.net_clearance
+    )
+
+
+@jit
+def lost_control(gp, ob, mi) -> bool:
+    """Outside the arena volume, or faster than its task ever asks plus ``speed_margin``."""
+    v = math.sqrt(ob.vel[0] ** 2 + ob.vel[1] ** 2 + ob.vel[2] ** 2)
+    return not inside(gp, ob) or v > asked_speed(gp, mi) + gp.speed_margin
+
+
+@jit
+def _lose(gs, ob, t: float) -> None:
+    """Lost control: the flagged command goes out at once (arena.offboard.command_due)."""
+    ob.t_next_ctrl = t
+    gs.losses += 1
+    _set(gs, LOST, t)
 
 
 @jit
@@ -243,10 +311,15 @@ def supervise(gs, gp, ob, op, mi, t: float) -> None:
     ph = gs.phase
     el = t - gs.t_stage
     ops = gp.task != TRIAL
+    if seen and commanding(st) and st != LOST and lost_control(gp, ob, mi):
+        _lose(gs, ob, t)  # the regular controller does not hold it: the fail-safe takes over
+        return
     if st == WAIT:
-        if heard and seen and ph == IDLE and not gs.calibrating:
+        if heard and seen and ph == IDLE and not gs.calibrating and inside(gp, ob):
             take_off(gs, gp, ob, op, mi, t)
         elif ops and heard and seen and gs.has_home and z > 0.3 and _flying(ph):
+            if lost_control(gp, ob, mi):
+                return  # not taken over out of the volume, or racing
             # met flying (our restart, a router restart): take it over where it is, the
             # estimator has re-converged
             for j in range(3):
@@ -280,13 +353,24 @@ def supervise(gs, gp, ob, op, mi, t: float) -> None:
         if el > 0.5:
             _set(gs, GROUNDED, t)  # stop commanding: the vehicle idles
     elif st == GROUNDED:
-        if heard and seen and ph == IDLE and el > 1.0:
-            take_off(gs, gp, ob, op, mi, t)
+        # its data link is back: fly it again, whether it idles or its entry gate cut its motors
+        # while no update came (gate_update_age); the firmware hands control back from either
+        if heard and seen and (ph == IDLE or ph == MOTORS_OFF) and z < 0.15 and el > 1.0:
+            if inside(gp, ob):
+                take_off(gs, gp, ob, op, mi, t)
+    elif st == LOST:
+        if ph == IDLE or ph == MOTORS_OFF:
+            _set(gs, DOWN, t)  # the fail-safe landed it, or its gate cut the motors
+    elif st == DOWN:
+        if gs.calibrating:
+            _set(gs, WAIT, t)  # powered on again: start from scratch
 
 
 @jit
 def release(gs, mi, t_start: float, t: float) -> None:
     """At time t, start a held trial's line at t_start (both ground-station time)."""
+    if gs.stage != HOLD:
+        return  # lost meanwhile: it stays with its fail-safe
     mi.t_start = t_start
     _set(gs, MISSION, t)
 

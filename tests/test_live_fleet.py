@@ -616,13 +616,17 @@ def test_ground_stage_machine_takeoff_mission_data_loss_landing():
     tr = g.add("v01", 0.0)
     assert tuple(g.gs["home"][tr.index]) == (-3.0, -3.0) and g.stage("v01") == "wait"
     frames, upd, due = np.zeros((1, 9)), np.zeros((1, 10)), np.zeros(1, dtype=np.bool_)
-    state = {"t": 0.0, "z": 0.0}
+    state = {"t": 0.0, "z": 0.0, "goal": 0.0}
 
     def run(seconds, phase=None, reason="none"):
         cmds = []
         end = state["t"] + seconds
         while state["t"] < end:
             t = state["t"]
+            # it climbs and sinks at 0.5 m/s towards its goal height: a teleport would read as a
+            # vehicle racing out of control
+            step = state["goal"] - state["z"]
+            state["z"] += max(-0.0025, min(0.0025, step))
             frames[0] = (tr.index, t, -3.0, -3.0, state["z"], 1.0, 0.0, 0.0, 0.0)
             g.ingest(frames, 1, t, upd, due)
             if phase is not None:
@@ -636,15 +640,15 @@ def test_ground_stage_machine_takeoff_mission_data_loss_landing():
     assert g.stage("v01") == "wait"
     cmds = run(0.2, "idle")
     assert g.stage("v01") == "takeoff" and cmds and all(c[4] == 1.0 for c in cmds)
-    state["z"] = 1.0
+    state["goal"] = 1.0
     run(2.0, "offboard")
     assert g.stage("v01") == "mission"
     assert tuple(g.mission["p0"][tr.index]) == (-3.0, -3.0, 1.0)
     run(1.2)  # telemetry stops: the data channel is lost
     assert g.stage("v01") == "landing"
     assert g.mission["v"][tr.index][2] < 0.0  # a normal descent, commands still flowing
-    state["z"] = 0.0
-    cmds = run(0.3)
+    state["goal"] = 0.0
+    cmds = run(2.3)
     assert g.stage("v01") == "landed" and cmds[-1][0] == 0.0  # motors to idle on the floor
     run(0.5)
     assert g.stage("v01") == "grounded" and run(0.5) == []  # no more commands: it idles

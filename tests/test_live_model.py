@@ -112,7 +112,7 @@ def test_model_items_file_then_keys_and_per_vehicle_draws():
 def test_live_plant_rows_are_the_simulators():
     """A live vehicle handed a trial's model and draws gets the PLANT_PARAMS row the simulator
     builds for that trial, field for field, except the gyro bias, which the vehicle process
-    applies once its power-on calibration ends."""
+    applies once its power-on calibration ends, and the nets, which the live arena always has."""
     from arena.campaign import runner, spec
     from vehicle import host
 
@@ -125,6 +125,8 @@ def test_live_plant_rows_are_the_simulators():
         sim_row = b.pp[t.index]
         for name in sim_row.dtype.names:
             want = np.zeros(3) if name == "gyro_bias" else sim_row[name]
+            if name == "nets":
+                want = True  # the simulator's open space (nets = false) is not flown live
             assert np.array_equal(pp[0][name], want), (t.variant, name)
     assert np.any(b.pp[trials[0].index]["gyro_bias"] != 0.0)
 

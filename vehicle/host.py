@@ -7,7 +7,8 @@ Time is passed in; processes, sockets and clocks live in the process that hosts 
 
 Vehicles power on resting on the floor, idle, and calibrate their gyros for 2 s (Sec. V-B). A
 ``kill`` fault cuts a vehicle's power: the firmware stops and the plant falls with its motors
-spinning down; :func:`power_on` brings it back where it lies, with fresh firmware.
+spinning down; :func:`power_on` brings it back where it lies, with fresh firmware (a vehicle
+caught by a net is taken out of it and put down just inside).
 """
 
 from __future__ import annotations
@@ -173,11 +174,13 @@ def power_on(fw: np.ndarray, ps: np.ndarray, pp: np.ndarray, i: int, t: float) -
     """Power vehicle i on again where it lies: on the floor below where it was (if the power came
     back before it landed, it is put down there), level at its heading, at rest, and with fresh
     firmware whose power-on calibration starts now (calibration.accumulate times it from cal_t0).
-    Its gyro bias is cleared until that calibration ends, as at the first power-on."""
+    Its gyro bias is cleared until that calibration ends, as at the first power-on. A vehicle
+    caught by a net has been taken out of it (vehicle.plant.free)."""
     fresh, _ = firmware.new(1)
     fw[i] = fresh[0]
     fw["cal_t0"][i] = t
     r = ps[i]
+    plant.free(r, pp[i])
     qw, qx, qy, qz = (float(q) for q in r["quat"])
     psi = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))  # eq (10)
     r["quat"] = (math.cos(0.5 * psi), 0.0, 0.0, math.sin(0.5 * psi))

@@ -4,6 +4,13 @@ drag, induced inflow), each an explicit parameter whose zero gives the paper's i
 
 Rotor layout follows eq (4): rotor 1 on +x, 2 on +y, 3 on -x, 4 on -y of the body frame; rotors
 1 and 3 turn one way, 2 and 4 the other. The arena is 10 x 10 x 10 m with its floor at z = 0.
+
+The arena's nets hang at |x| = |y| = ``arena_half`` and its ceiling is at ``arena_height``
+(``nets``). A vehicle that reaches one is caught there: it stops, its rotors are fouled in the net
+and give no thrust whatever the firmware commands, and it falls to the floor below the point where
+it was caught. It stays down, rotors fouled, until it is powered on again (:func:`free`, called by
+vehicle.host.power_on: someone has taken it out of the net). Without nets (``nets`` False, open
+space) crossing the arena's bounds is only recorded (``left_arena``).
 """
 
 from __future__ import annotations
@@ -41,8 +48,13 @@ PLANT_PARAMS = RecordSpec(
         Field("gyro_bias", 0.0, shape=(3,), doc="constant gyro bias (p, q, r), rad/s"),
         Field("gyro_noise", 0.0, doc="gyro white-noise density, rad/s/sqrt(Hz)"),
         Field("wind", 0.0, shape=(3,), doc="steady wind, m/s (airspeed = v - wind)"),
-        Field("arena_half", 5.0, doc="half-width of the arena, m"),
-        Field("arena_height", 10.0, doc="height of the arena, m"),
+        Field(
+            "arena_half", 5.0, doc="half-width of the arena, m: its nets hang at |x|, |y| = this"
+        ),
+        Field("arena_height", 10.0, doc="height of the arena, m: its ceiling"),
+        Field(
+            "nets", True, "?", doc="the nets and the ceiling catch a vehicle (False: open space)"
+        ),
     ],
 )
 
@@ -59,7 +71,12 @@ PLANT_STATE = RecordSpec(
         Field("impacted", False, "?", doc="has touched down since the last lift-off"),
         Field("impact_t", math.nan, doc="time of the touchdown since the last lift-off, s"),
         Field("impact_speed", math.nan, doc="|v| at that touchdown, m/s"),
-        Field("left_arena", False, "?", doc="crossed the nets"),
+        Field(
+            "left_arena", False, "?", doc="reached the nets or the ceiling (open space: crossed)"
+        ),
+        Field("caught", False, "?", doc="in a net, or fallen from it: no thrust until powered on"),
+        Field("caught_t", math.nan, doc="when the vehicle was last caught, s"),
+        Field("caught_pos", math.nan, shape=(3,), doc="where it was caught: on the net, m"),
         Field("rng", np.uint64(1), "u8"),
         Field("rng_has_spare", False, "?"),
         Field("rng_spare", 0.0),
@@ -82,6 +99,10 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
     Semi-implicit Euler for translation and the exact exponential map for attitude: at 800 Hz the
     integration error is far below the model errors studied here.
     """
+    if s.caught:
+        _fall_from_net(s, p, t, dt)
+        _sample_gyro(s, p, dt)
+        return
     qw, qx, qy, qz = s.quat[0], s.quat[1], s.quat[2], s.quat[3]
     # body z axis b3 = R e3, and body x, y axes for drag
     r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
@@ -174,18 +195,83 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
         s.quat[2] = ny * inv
         s.quat[3] = nz * inv
 
-    if abs(s.pos[0]) > p.arena_half or abs(s.pos[1]) > p.arena_half:
+    if p.nets:
+        if (
+            abs(s.pos[0]) >= p.arena_half
+            or abs(s.pos[1]) >= p.arena_half
+            or s.pos[2] >= p.arena_height
+        ):
+            _catch(s, p, t + dt)
+    elif abs(s.pos[0]) > p.arena_half or abs(s.pos[1]) > p.arena_half:
         s.left_arena = True
     if s.pos[2] <= 0.0:
-        # the floor: record the first impact, then the vehicle rests (no bounce)
-        if not s.impacted:
-            s.impacted = True
-            s.impact_t = t + dt
-            s.impact_speed = math.sqrt(s.vel[0] ** 2 + s.vel[1] ** 2 + s.vel[2] ** 2)
-        s.pos[2] = 0.0
-        s.on_floor = True
-        _rest(s)
+        _floor(s, t, dt)
     _sample_gyro(s, p, dt)
+
+
+@jit
+def _floor(s, t: float, dt: float) -> None:
+    """The floor: record the first impact, then the vehicle rests (no bounce)."""
+    if not s.impacted:
+        s.impacted = True
+        s.impact_t = t + dt
+        s.impact_speed = math.sqrt(s.vel[0] ** 2 + s.vel[1] ** 2 + s.vel[2] ** 2)
+    s.pos[2] = 0.0
+    s.on_floor = True
+    _rest(s)
+
+
+@jit
+def _catch(s, p, t: float) -> None:
+    """A net or the ceiling caught the vehicle at time t: it stops on the net, rotors fouled."""
+    s.pos[0] = min(p.arena_half, max(-p.arena_half, s.pos[0]))
+    s.pos[1] = min(p.arena_half, max(-p.arena_half, s.pos[1]))
+    s.pos[2] = min(p.arena_height, s.pos[2])
+    s.caught = True
+    s.left_arena = True
+    s.caught_t = t
+    for i in range(3):
+        s.caught_pos[i] = s.pos[i]
+    _rest(s)
+    for i in range(4):
+        s.f[i] = 0.0
+
+
+@jit
+def _fall_from_net(s, p, t: float, dt: float) -> None:
+    """Caught: no thrust whatever the firmware commands; it slides down the net to the floor,
+    in free fall, and stays there."""
+    for i in range(4):
+        s.f[i] = 0.0
+    if s.on_floor:
+        _rest(s)
+        return
+    s.vel[0] = 0.0
+    s.vel[1] = 0.0
+    s.vel[2] -= p.g * dt
+    s.pos[2] += s.vel[2] * dt
+    for i in range(3):
+        s.omega[i] = 0.0
+    if s.pos[2] <= 0.0:
+        _floor(s, t, dt)
+
+
+FREED_INSIDE = 0.5
+"""m inside the nets where a vehicle taken out of a net is put down (:func:`free`)."""
+
+
+def free(s, p) -> None:
+    """Take a caught vehicle (a plant state row) out of the net: put it down on the floor
+    FREED_INSIDE m inside every net it lies at, rotors free. The record of the catch is kept."""
+    if not s["caught"]:
+        return
+    half = float(p["arena_half"])
+    for j in range(2):
+        x = float(s["pos"][j])
+        if abs(x) > half - FREED_INSIDE:
+            s["pos"][j] = math.copysign(half - FREED_INSIDE, x)
+    s["pos"][2] = 0.0
+    s["caught"] = False
 
 
 @jit

@@ -1,9 +1,11 @@
 """`arena campaign run FILE --out DIR [--backend sim|zenoh] [--connect EP] [--seed N] [--ideal-too]
 [--quiet]`
 
-Writes DIR/trials.csv, DIR/summary.json, DIR/comparison.md and DIR/fig5.png (each atomically),
-prints the comparison table on stdout and a progress bar on stderr (on a terminal, unless
---quiet). A bad file or argument exits 2 with one line naming it.
+Writes DIR/trials.csv, DIR/summary.json, DIR/comparison.md and DIR/fig5.png, as one set: into a
+temporary directory beside DIR, swapped into place at the end (arena.atomic.atomic_set), so an
+interrupted run leaves DIR's previous complete set and its other files as they were. Prints the
+comparison table on stdout and a progress bar on stderr (on a terminal, unless --quiet). A bad
+file or argument exits 2 with one line naming it.
 
 ``--backend sim`` (default) flies the campaign as one lockstep-simulator batch; ``--backend zenoh``
 flies the same file on live vehicle processes over Zenoh in real time (arena.campaign.live): a
@@ -20,7 +22,7 @@ from pathlib import Path
 
 import msgspec
 
-from arena.atomic import atomic_write
+from arena.atomic import atomic_set, atomic_write
 from channels.args import UsageError
 
 OUTPUTS = ("trials.csv", "summary.json", "comparison.md", "fig5.png")
@@ -168,18 +170,22 @@ def run_command(args) -> int:
 
 
 def _write_outputs(out, result, rows: list[dict], summary: dict) -> tuple[str, float, float]:
-    """trials.csv, summary.json, comparison.md and fig5.png, each written atomically, the same
-    for either backend; returns the comparison table and when the figure started and ended."""
+    """trials.csv, summary.json, comparison.md and fig5.png, the same for either backend, as one
+    set: written into a temporary directory beside ``out`` and swapped into place at the end
+    (arena.atomic.atomic_set: only these four files are replaced, the directory's other files
+    stay); returns the comparison table and when the figure started and ended."""
     from arena.campaign import compare, fig5, metrics
 
     table = compare.markdown(summary)
-    metrics.write_trials_csv(out / "trials.csv", rows)
-    metrics.write_summary_json(out / "summary.json", summary)
-    with atomic_write(out / "comparison.md") as f:
-        f.write(table)
-    t_fig = time.perf_counter()
-    fig5.write(out / "fig5.png", result, rows)
-    return table, t_fig, time.perf_counter()
+    with atomic_set(out, OUTPUTS) as new:
+        metrics.write_trials_csv(new / "trials.csv", rows)
+        metrics.write_summary_json(new / "summary.json", summary)
+        with atomic_write(new / "comparison.md") as f:
+            f.write(table)
+        t_fig = time.perf_counter()
+        fig5.write(new / "fig5.png", result, rows)
+        t_end = time.perf_counter()
+    return table, t_fig, t_end
 
 
 def _run_live(args, c, connect, t_start: float) -> int:

@@ -41,6 +41,8 @@ OUTCOMES = {
     "(lower than the last measured height, or sinking)",
     "floor_in_hover": "hit the floor during the emergency hover (the paper's 8 m/s case)",
     "ballistic": "the entry gate refused the estimate: motors off, ballistic fall",
+    "net": "caught by a net or the ceiling of the arena: its rotors stopped there and it fell to "
+    "the floor below (vehicle.plant), whatever the fault did",
     "recovered": "handed back to the offboard controller (the cause cleared) before any floor "
     "contact",
     "airborne": "still in the air at the end of the run",
@@ -91,7 +93,12 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ),  # fmt: skip
     ("t_onset", "s", "simulated time the fault started"),
     ("onset_speed", "m/s", "|v| at onset"),
-    ("left_arena", "", "1 if the vehicle crossed the arena's nets (|x| or |y| > 5 m)"),
+    (
+        "left_arena",
+        "",
+        "1 if the vehicle reached the arena's nets (|x| or |y| = 5 m) or ceiling (10 m): caught "
+        "there (outcome net); in open space (nets = false), crossed them",
+    ),
     (
         "gyro_bias_p",
         "rad/s",
@@ -160,7 +167,8 @@ class Flown:
     speed_after_hover: float  # |v| as the emergency hover ended; NaN if it did not run its time
     t_impact: float  # first floor contact after onset; NaN if none
     v_impact: float  # |v| at that contact
-    left_arena: bool  # crossed the nets
+    left_arena: bool  # reached the nets or the ceiling (open space: crossed them)
+    caught: bool  # caught by a net or the ceiling (outcome net)
     landing_time: float  # the crash landing's planned duration, s (NaN: unknown)
     dt: float  # onboard step, s
 
@@ -210,6 +218,7 @@ def from_batch(r: Result, t: Trial) -> Flown:
         t_impact=t_imp,
         v_impact=v_imp,
         left_arena=bool(ps["left_arena"]),
+        caught=bool(ps["caught"]) or not math.isnan(float(ps["caught_t"])),
         landing_time=float(fw["landing_time"]),
         dt=dt,
     )
@@ -229,7 +238,7 @@ def row(f: Flown) -> dict[str, Any]:
         out[f"time_{name}"] = float(f.phase_time[ph])
     t_on = f.t_onset
     if math.isnan(t_on):
-        out["outcome"] = "no_fault"
+        out["outcome"] = "net" if f.caught else "no_fault"
         return out
     out.update(t_onset=t_on, onset_speed=f.onset_speed, max_drift=f.max_drift)
     out["speed_after_hover"] = f.speed_after_hover
@@ -274,7 +283,7 @@ def row(f: Flown) -> dict[str, Any]:
                 outcome = "floor_in_landing"
     else:
         outcome = "airborne"
-    out["outcome"] = outcome
+    out["outcome"] = "net" if f.caught else outcome
     return out
 
 
@@ -368,6 +377,7 @@ def summarize(r: Result, rows: list[dict[str, Any]], source: str = "") -> dict[s
         "lead_time": c.lead_time,
         "height": c.height,
         "ideal_too": any(t.variant == "ideal" for t in r.trials),
+        "nets": c.nets,
         "outcomes": OUTCOMES,
         "columns": {name: {"unit": unit, "meaning": doc} for name, unit, doc in COLUMNS},
         "cases": cases,
@@ -413,29 +423,38 @@ def from_recording(
     *,
     dt: float = 1.25e-3,
     landing_time: float = math.nan,
+    lane_y: float = 0.0,
 ) -> Flown:
     """A trial flown live, measured from plain recorded arrays with the definitions the
     simulator measures by (arena.sim._observe).
 
     ``rec`` rows are Rec columns (only t, x, y, z, vx, vy, vz are used) on the trial clock,
     positions relative to the trial's own line (y = 0 on its line), oldest first, at the truth
-    rate; ``tr`` is the transitions log (t, src, dst, reason) on the same clock; ``final_phase``
-    the last phase seen; ``t_onset`` when the fault took effect (NaN: it never did); ``t_stop``
-    when the run stopped. What a recording cannot give exactly is estimated:
+    rate (``lane_y``: where its line lies in the arena); ``tr`` is the transitions log (t, src,
+    dst, reason) on the same clock; ``final_phase`` the last phase seen; ``t_onset`` when the
+    fault took effect (NaN: it never did); ``t_stop`` when the run stopped. What a recording
+    cannot give exactly is estimated:
 
     * the first floor contact lies between the last sample above the floor and the first at
       z <= 0 after onset, extrapolating the last interval's height and acceleration (the plant's
       exact touchdown is not published);
     * the time per phase comes from the transitions; speeds and the onset position are
-      interpolated at the logged times.
+      interpolated at the logged times;
+    * a net or the ceiling caught the vehicle if its true position ever reached one (the plant
+      stops it exactly there); the live arena always has its nets.
     """
-    from arena.campaign.spec import ARENA_HALF
+    from arena.campaign.spec import ARENA_HALF, ARENA_HEIGHT
 
     ok = ~np.isnan(rec[:, 0])
     rec = rec[ok]
     rec = rec[rec[:, 0] <= t_stop + 1e-9]
     ts = rec[:, 0].astype(float)
-    out_of = (np.abs(rec[:, _X]) > ARENA_HALF) | (np.abs(rec[:, _Y]) > ARENA_HALF)
+    reach = 1e-6  # m: the plant puts a caught vehicle on the net itself
+    out_of = (
+        (np.abs(rec[:, _X]) >= ARENA_HALF - reach)
+        | (np.abs(rec[:, _Y] + lane_y) >= ARENA_HALF - reach)
+        | (rec[:, _Z] >= ARENA_HEIGHT - reach)
+    )
     flown = Flown(
         trial=t,
         rec=rec,
@@ -450,6 +469,7 @@ def from_recording(
         t_impact=math.nan,
         v_impact=math.nan,
         left_arena=bool(out_of.any()),
+        caught=bool(out_of.any()),
         landing_time=landing_time,
         dt=dt,
     )

@@ -154,6 +154,10 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
         mi["v"] = (case.initial_speed, 0.0, 0.0)
         for key, value in fault_fields(c, case).items():
             b.sim[i][key] = value
+    b.pp["nets"] = c.nets
+    if not c.nets:  # open space: the ground station keeps no arena volume either
+        b.gp["arena_half"] = math.inf
+        b.gp["arena_height"] = math.inf
     sim.prepare(b)
     return b, trials
 

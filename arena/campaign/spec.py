@@ -13,6 +13,7 @@ a file without [vehicle] flies the paper's ideal vehicle. [firmware] defaults ar
     duration = 8.0                   # s of simulated time per trial
     lead_time = 0.5                  # s of offboard flight before the fault
     height = 1.5                     # m
+    nets = true                      # the arena's nets catch a vehicle (false: open space)
     [vehicle]  ...                   # error model (Vehicle)
     [firmware] ...                   # onboard parameters (Firmware)
     [link]     ...                   # channel delays (Link)
@@ -97,6 +98,9 @@ class Campaign(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     lead_time: Range(0.0, 60.0) = 0.5  # s
     height: Range(0.0, ARENA_HEIGHT, lo_open=True) = 1.5  # m
     ideal_too: bool = False  # also fly every trial on the ideal vehicle
+    # the arena's nets and ceiling catch a vehicle that reaches them (vehicle.plant); false: open
+    # space, where crossing them is only recorded (the simulator only: live, the nets are there)
+    nets: bool = True
     vehicle: Vehicle = msgspec.field(default_factory=Vehicle)
     firmware: Firmware = msgspec.field(default_factory=Firmware)
     link: Link = msgspec.field(default_factory=Link)

@@ -116,7 +116,9 @@ def analyse(c: Campaign, flight: Flight, lane: Lane) -> tuple[metrics.Flown, str
                 f"the vehicle process ran {lane.late_at_onset} steps late within "
                 f"{ONSET_WINDOW:g} s of the onset"
             )
-    flown = metrics.from_recording(lane.trial, rec, trans, int(final), t_on, tau_stop)
+    flown = metrics.from_recording(
+        lane.trial, rec, trans, int(final), t_on, tau_stop, lane_y=lane.lane_y
+    )
     return flown, why
 
 

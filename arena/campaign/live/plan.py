@@ -137,6 +137,11 @@ def check_campaign(c: Campaign) -> list[str]:
                 "use --backend sim"
             )
     notes = []
+    if not c.nets:
+        notes.append(
+            "nets = false (open space) is the simulator's: the live arena has its nets, and they "
+            "catch a vehicle that reaches them"
+        )
     flown = [("model", c.vehicle)] + ([("ideal", IDEAL_VEHICLE)] if c.ideal_too else [])
     noise = mocap_noise(c)
     other = [
