@@ -308,6 +308,100 @@ def test_trials_csv_writer_interrupted_mid_rows(tmp_path, monkeypatch, small):
     assert target.read_bytes() == (out / "trials.csv").read_bytes()
 
 
+# ------------------------------------------------------------------------ whole result sets
+
+
+def _set_of(d: Path) -> dict[str, bytes]:
+    return {n: (d / n).read_bytes() for n in command.OUTPUTS if (d / n).exists()}
+
+
+def _old_set_with_own_files(small, out: Path) -> dict[str, bytes]:
+    """A previous complete set in ``out`` (seed 12), beside files of the user's own."""
+    f, _ = small
+    assert _run_cli([str(f), "--out", str(out), "--quiet", "--seed", "12"]) == 0
+    (out / "notes.txt").write_text("the user's own\n")
+    (out / "plots").mkdir()
+    (out / "plots" / "mine.png").write_bytes(b"png")
+    os.chmod(out, 0o750)
+    return _set_of(out)
+
+
+def _own_files_kept(out: Path) -> None:
+    assert (out / "notes.txt").read_text() == "the user's own\n"
+    assert (out / "plots" / "mine.png").read_bytes() == b"png"
+    assert sorted(p.name for p in out.iterdir()) == sorted([*command.OUTPUTS, "notes.txt", "plots"])
+    assert os.stat(out).st_mode & 0o777 == 0o750
+    assert [p.name for p in out.parent.iterdir() if p.name.startswith(".")] == []
+
+
+def test_outputs_replace_the_previous_set_as_one_and_keep_other_files(small, tmp_path, monkeypatch):
+    f, ref = small
+    new = _set_of(ref)
+    out = tmp_path / "out"
+    old = _old_set_with_own_files(small, out)
+    assert set(old) == set(command.OUTPUTS) and old["trials.csv"] != new["trials.csv"]
+    # interrupted while the new set is being written (its last file, the figure): the previous
+    # complete set stays, nothing of the new one shows
+    from arena.campaign import fig5
+
+    real = fig5.write
+
+    def interrupted(path, *a, **k):
+        real(path, *a, **k)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fig5, "write", interrupted)
+    assert _run_cli([str(f), "--out", str(out), "--quiet"]) == 130
+    assert _set_of(out) == old
+    _own_files_kept(out)
+    monkeypatch.setattr(fig5, "write", real)
+    # a complete run: the new set at once, the user's files still there
+    assert _run_cli([str(f), "--out", str(out), "--quiet"]) == 0
+    assert _set_of(out) == new
+    _own_files_kept(out)
+    # where the directories cannot be exchanged in one step: two renames, the same result
+    from arena import atomic
+
+    monkeypatch.setattr(atomic, "_exchange", lambda a, b: False)
+    assert _run_cli([str(f), "--out", str(out), "--quiet", "--seed", "12"]) == 0
+    assert _set_of(out) == old
+    _own_files_kept(out)
+
+
+def test_sigint_mid_run_leaves_the_previous_set_or_the_new_one(small, tmp_path):
+    """A real `arena campaign run` over a directory holding a complete earlier set (and files of
+    the user's own) is interrupted with SIGINT at points spread over its whole run, the last
+    ones inside the writing: each time the directory holds one complete set, old or new."""
+    import shutil
+    import signal
+    import time
+
+    f, ref = small
+    new = _set_of(ref)
+    out = tmp_path / "out"
+    old = _old_set_with_own_files(small, out)
+    argv = [sys.executable, "-m", "arena", "campaign", "run", str(f), "--out", str(out), "--quiet"]
+    t0 = time.monotonic()
+    subprocess.run(argv, cwd=ROOT, check=True, capture_output=True)
+    full = time.monotonic() - t0  # one whole run, start-up to the last file
+    seen = set()
+    for frac in (0.3, 0.6, 0.75, 0.85, 0.9, 0.95, 0.98, 1.0, 1.05):
+        for name, data in old.items():  # back to the earlier set
+            (out / name).write_bytes(data)
+        p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        time.sleep(frac * full)
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=60)
+        got = _set_of(out)
+        assert got in (old, new), (frac, p.returncode, {n: got.get(n) == new.get(n) for n in new})
+        if p.returncode == 0:  # it finished before the signal
+            assert got == new
+        seen.add("new" if got == new else "old")
+        _own_files_kept(out)
+    assert "old" in seen  # an interrupt landed before the swap at least once
+    shutil.rmtree(out)
+
+
 # ------------------------------------------------------------------------------------- outcomes
 
 

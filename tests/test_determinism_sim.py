@@ -20,7 +20,7 @@ from vehicle.phases import MOTORS_OFF, OFFBOARD
 
 T_END = 6.0
 REC_EVERY = 8
-SEEDS = [11, 22, 33, 44, 55]
+SEEDS = [11, 22, 33, 44, 55, 66]
 RECORDS = tuple(f.name for f in dataclasses.fields(sim.Batch))
 
 # one row per vehicle: every source of randomness on, and every kind of fault
@@ -62,6 +62,11 @@ SPECS = [
         "pp": {"gyro_noise": hb.GYRO_NOISE_DENSITY},
         "sim": {"fault_kind": sim.MOCAP_OUTAGE, "trigger_value": 0.85, "corrupt_theta": 1.2},
     },
+    {  # the emergency hover overshoots into the net at x = 5 m: caught, it falls
+        "pp": REAL,
+        "mission": {"kind": missions.LINE, "p0": (1.0, 2.0, 1.2), "v": (4.0, 0.0, 0.0)},
+        "sim": {"fault_kind": sim.MOCAP_OUTAGE, "trigger": sim.X_CROSSES, "trigger_value": 3.0},
+    },
 ]
 
 
@@ -102,9 +107,11 @@ def test_the_scenarios_do_what_they_say(reference):
     assert b.fw["n_transitions"].min() >= 1
     assert b.fw["phase"][4] == MOTORS_OFF  # 1.2 rad corrupt pitch fails the gate
     assert b.fw["phase"][0] == OFFBOARD  # mocap came back
+    assert b.ps["caught"][5] and not b.ps["caught"][:5].any()  # the net caught one
     assert b.link_cmd["dropped"][2] > 0 and b.link_mocap["dropped"][3] > 0
-    assert rec.shape == (5, int(round(T_END / hb.DT)) // REC_EVERY + 1, sim.NREC)
-    assert len({rec[i, :, 1:7].tobytes() for i in range(5)}) == 5
+    n = len(SPECS)
+    assert rec.shape == (n, int(round(T_END / hb.DT)) // REC_EVERY + 1, sim.NREC)
+    assert len({rec[i, :, 1:7].tobytes() for i in range(n)}) == n
 
 
 def test_same_seeds_same_bytes(reference, record_diff):
@@ -126,7 +133,7 @@ def test_different_seeds_differ(reference):
 
 
 @pytest.mark.parametrize("i", range(len(SPECS)))
-def test_alone_or_in_a_batch_of_five(reference, record_diff, i):
+def test_alone_or_in_the_batch(reference, record_diff, i):
     b5, rec5 = reference
     b1, rec1 = run([SPECS[i]], [SEEDS[i]])
     assert rec1[0].tobytes() == rec5[i].tobytes()
@@ -135,7 +142,7 @@ def test_alone_or_in_a_batch_of_five(reference, record_diff, i):
 
 def test_batch_order_does_not_matter(reference, record_diff):
     b5, rec5 = reference
-    order = [3, 0, 4, 2, 1]
+    order = [3, 5, 0, 4, 2, 1]
     b, rec = run([SPECS[j] for j in order], [SEEDS[j] for j in order])
     for k, j in enumerate(order):
         assert rec[k].tobytes() == rec5[j].tobytes()
