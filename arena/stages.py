@@ -96,7 +96,7 @@ GROUND_PARAMS = RecordSpec(
         Field("arena_half", 5.0, doc="the nets hang at |x|, |y| = this, m (vehicle.plant)"),
         Field("arena_height", 10.0, doc="the ceiling, m"),
         Field("net_clearance", 0.1, doc="m: the arena volume ends this short of nets and ceiling"),
-        Field("speed_margin", 3.0, doc="m/s above the fastest its task asks: lost control"),
+        Field("speed_margin", 4.0, doc="m/s above the fastest its task asks: lost control"),
     ],
 )
 

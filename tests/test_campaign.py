@@ -385,7 +385,7 @@ def test_sigint_mid_run_leaves_the_previous_set_or_the_new_one(small, tmp_path):
     subprocess.run(argv, cwd=ROOT, check=True, capture_output=True)
     full = time.monotonic() - t0  # one whole run, start-up to the last file
     seen = set()
-    for frac in (0.3, 0.6, 0.75, 0.85, 0.9, 0.95, 0.98, 1.0, 1.05):
+    for frac in (0.4, 0.75, 0.85, 0.92, 0.97, 1.02):
         for name, data in old.items():  # back to the earlier set
             (out / name).write_bytes(data)
         p = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)

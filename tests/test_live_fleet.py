@@ -328,6 +328,56 @@ def test_data_cut_lands_with_regular_controller(arena):
 
 
 @pytest.mark.live
+def test_data_cut_of_8_s_lands_then_flies_again_after_the_gate_cut_the_motors(arena):
+    """`arena inject data-loss v01 --for 8`: the ground station lands v01 with the regular
+    controller (Sec. III) and stops commanding it; v01's own entry gate then cuts its motors on
+    the floor (no commands: command timeout; its last update over 2 s old: gate_update_age).
+    Once the data link is back, the ground station flies it again from motors_off."""
+    _fly(arena, 2, "hover")
+    t0 = arena.clock("v01")
+    fault_board.inject(arena.session, arena.arena, "data_loss", "v01", 8.0, source="test")
+    arena.wait(lambda: arena.truth["v01"][-1].z == 0.0, 15.0, "v01 landed")
+    arena.wait(
+        lambda: arena.entered("v01", "motors_off", t0, "gate_update_age"),
+        30.0,
+        "v01 reporting again, its gate having cut its motors on the floor",
+    )
+    assert not arena.entered("v01", "crash_landing", t0)  # landed by the ground station
+    arena.wait(lambda: arena.all_flying(["v01"]), 30.0, "v01 flying again")
+    assert arena.entered("v01", "offboard", t0, "cause_cleared")
+    assert arena.truth["v02"][-1].z > 0.7  # the other vehicle flew on
+
+
+@pytest.mark.live
+def test_a_vehicle_circling_into_the_net_is_caught_falls_and_stays_down(arena):
+    """v01's circle (radius 1.2 m about a centre 1.2 m short of its pad at x = -3 m) reaches
+    x = -5.4 m, through the net. The ground station finds it outside the arena volume and
+    sends the mocap-lost flag, so its fail-safe takes over; the net catches it, it falls, and it
+    stays down, not commanded, while v02 circles on. It is never offboard in the net."""
+    ids = _fly(arena, 2, "circle", offboard_args=("--radius", "1.2"))
+    t0 = arena.clock("v01")
+
+    def in_net():
+        return next((s for s in arena.truth["v01"] if abs(s.x) >= 5.0 - 1e-9), None)
+
+    arena.wait(in_net, 30.0, "v01 in the net")
+    caught = in_net()
+    assert caught.x == -5.0
+    arena.wait(lambda: arena.truth["v01"][-1].z == 0.0, 10.0, "v01 fallen to the floor")
+    assert arena.truth["v01"][-1].x == -5.0  # below where it was caught
+    assert arena.entered("v01", "emergency_hover", t0, "mocap_lost")  # the ground's flag
+    arena.holds(
+        lambda: arena.truth["v01"][-1].z == 0.0 and arena.tel["v01"].phase != "offboard",
+        ["v01"],
+        3.0,
+        "v01 stays down, off offboard control",
+    )
+    late = [x for x in arena.tel_history["v01"] if x.t >= caught.t and x.phase == "offboard"]
+    assert late == [], late[:3]
+    assert arena.all_flying([ids[1]])
+
+
+@pytest.mark.live
 def test_offboard_killed_and_restarted_takes_the_fleet_back(arena):
     ids = _fly(arena, 2, "hover")
     t0 = {v: arena.clock(v) for v in ids}

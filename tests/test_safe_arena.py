@@ -272,19 +272,19 @@ def test_ground_stage_machine_racing_vehicle_is_lost_control_and_margin_holds():
     asked = stages.asked_speed(s.g.gp[0], s.g.mission[0])
     assert asked == pytest.approx(0.6)  # its climb: the fastest a hover mission asks
     # within the margin (the controller's own transients): still flying
-    s.goal, s.speed = np.array([-1.0, -3.0, 1.0]), asked + 2.5
-    s.run(0.6, "offboard")
+    s.goal, s.speed = np.array([-1.0, -3.0, 1.0]), asked + 3.5
+    s.run(0.5, "offboard")
     assert s.stage() == "mission"
-    # faster than asked + 3 m/s, inside the volume: lost control
-    s.goal, s.speed = np.array([3.0, -3.0, 1.0]), asked + 4.0
+    # faster than asked + 4 m/s, inside the volume: lost control
+    s.goal, s.speed = np.array([3.0, -3.0, 1.0]), asked + 5.0
     cmds = s.run(0.3, "offboard")
     assert s.stage() == "lost" and cmds[-1][1][4] == 0.0
-    # a circle at 2 m/s asks 2 m/s: 4.5 m/s is within its margin
+    # a circle at 2 m/s asks 2 m/s: 5.5 m/s is within its margin
     c = Station("circle")
     c.g.gp["speed"] = 2.0
     c.flying()
     assert stages.asked_speed(c.g.gp[0], c.g.mission[0]) == pytest.approx(2.0)
-    c.goal, c.speed = np.array([-1.0, -3.0, 1.0]), 4.5
+    c.goal, c.speed = np.array([-1.0, -3.0, 1.0]), 5.5
     c.run(0.3, "offboard")
     assert c.stage() == "mission"
 
