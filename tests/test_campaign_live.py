@@ -215,6 +215,43 @@ def test_live_campaign_end_to_end_agrees_with_the_simulator(tmp_path, capsys, mo
     assert not math.isnan(s_live["cases"][1]["mean"]["speed_after_hover"])
 
 
+NET = """
+name = "live_net"
+seed = 3
+trials = 1
+duration = 5.0
+lead_time = 0.5
+height = 1.0
+
+[[case]]
+name = "line into the net"
+initial_speed = 2.0
+"""
+
+
+@pytest.mark.live
+def test_live_trial_flown_into_the_net_is_outcome_net_as_in_the_simulator(tmp_path, capsys):
+    """A line at 2 m/s to the +x net, no fault: on both backends the ground station finds the
+    vehicle outside the arena volume and hands it to its fail-safe; the net catches it (outcome
+    net). Live, that departure from offboard control is the ground station's and not the host's:
+    the trial is not flown again."""
+    f = tmp_path / "net.toml"
+    f.write_text(NET)
+    for backend in ("sim", "zenoh"):
+        out = tmp_path / backend
+        rc = cli.main(
+            ["campaign", "run", str(f), "--out", str(out), "--backend", backend, "--quiet"]
+        )
+        assert rc == 0, capsys.readouterr().err
+        with open(out / "trials.csv", newline="") as fh:
+            (row,) = list(csv.DictReader(fh))
+        assert row["outcome"] == "net" and row["left_arena"] == "1", (backend, row)
+        s = json.loads((out / "summary.json").read_text())
+        assert s["cases"][0]["outcomes"]["net"] == 1
+        if backend == "zenoh":
+            assert s["live"]["retried"] == {} and s["live"]["still_disturbed"] == []
+
+
 def _children(pid: int) -> set[int]:
     out = set()
     for d in os.listdir("/proc"):

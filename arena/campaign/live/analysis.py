@@ -10,9 +10,10 @@ next frame), for a link fault the moment our publisher went down.
 
 The host can decide a trial: on a loaded 2-core machine a vehicle process that falls > 50 ms
 behind meets the command timeout in its catch-up burst, a stalled mocap service trips the
-mocap-lost flag. A trial that left offboard control before its fault, whose mocap gap did not last
-the fault's duration, or whose vehicle process ran more than ``LATE_AT_ONSET`` steps late around
-the onset, is :func:`disturbed` and flown again.
+mocap-lost flag. A trial that left offboard control before its fault (unless the ground station
+itself found it out of control: arena.stages LOST), whose mocap gap did not last the fault's
+duration, or whose vehicle process ran more than ``LATE_AT_ONSET`` steps late around the onset,
+is :func:`disturbed` and flown again.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from arena.campaign.live.plan import Flight, Lane
 from arena.campaign.spec import Campaign
 from arena.sim import NREC, Rec
 from channels.faults import MOCAP_KINDS
-from vehicle.phases import OFFBOARD, PHASES, REASONS
+from vehicle.phases import OFFBOARD, PHASES, R_MOCAP_LOST, REASONS
 from vehicle.rotation import quat_to_euler
 
 FRAME_PERIOD = 1.0 / 200.0
@@ -127,6 +128,8 @@ def disturbed(f, trans, t_on: float, tau_stop: float, lane: Lane, flight: Flight
     decided it."""
     end = tau_stop if math.isnan(t_on) else t_on
     early = [x for x in trans if x[1] == OFFBOARD and x[2] != OFFBOARD and -30.0 < x[0] < end]
+    if early and lane.lost and early[0][3] == R_MOCAP_LOST:
+        early = []  # the ground station's own flag: it found the vehicle out of control
     if early:
         x = early[0]
         return (

@@ -265,6 +265,7 @@ class TrialGround:
                 elif now >= t_end:
                     break
         for lane in flight.lanes:
+            lane.lost = bool(g.gs["losses"][lane.index] > 0)
             for pub in (lane.cmd_pub, lane.upd_pub):
                 try:
                     pub.undeclare()

@@ -51,6 +51,7 @@ class Lane:
     late: int = 0
     late0: int = 0
     late_at_onset: int = 0  # late steps of the vehicle process within ONSET_WINDOW of the onset
+    lost: bool = False  # the ground station found it out of control (arena.stages LOST)
     latency_ms: tuple = (math.nan, math.nan)  # truth: median, p99 above the fastest nearby
     truth: list = field(default_factory=list)  # (t_veh, recv, x, y, z, qw, qx, qy, qz, vx, vy, vz)
     # (t_veh, recv, phase, x, y, z, vx, vy, vz, phi, theta, late_steps of the process)
