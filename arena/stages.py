@@ -33,6 +33,7 @@ net or the ceiling: a vehicle caught by a net is outside it), or moving faster t
 asks plus ``speed_margin``, has lost control (LOST): the regular controller evidently does not hold
 it, so the fail-safe takes over. No vehicle is taken off, or taken over in flight, outside the
 volume.
+
 A vehicle met already flying (a restarted ground station) is taken over where it is. After an
 emergency landing, once mocap sees it again, it takes off again. A trial (task TRIAL) flies one
 line and ends ``t_after`` s after it came to rest on the floor after its fault, or at ``t_end``.

@@ -218,6 +218,7 @@ def _run_live(args, c, connect, t_start: float) -> int:
     rows = result.rows
     summary = metrics.summarize(result, rows, source=str(args.file))
     summary["backend"] = "zenoh"
+    summary["nets"] = True  # the live arena always has its nets (live.check_campaign notes it)
     summary["live"] = result.info
     table, t_fig, t_end = _write_outputs(out, result, rows, summary)
     if not args.quiet:
