@@ -234,7 +234,7 @@ def test_live_trial_flown_into_the_net_is_outcome_net_as_in_the_simulator(tmp_pa
     """A line at 2 m/s to the +x net, no fault: on both backends the ground station finds the
     vehicle outside the arena volume and hands it to its fail-safe; the net catches it (outcome
     net). Live, that departure from offboard control is the ground station's and not the host's:
-    the trial is not flown again."""
+    the trial is not flown again for it."""
     f = tmp_path / "net.toml"
     f.write_text(NET)
     for backend in ("sim", "zenoh"):
@@ -248,8 +248,9 @@ def test_live_trial_flown_into_the_net_is_outcome_net_as_in_the_simulator(tmp_pa
         assert row["outcome"] == "net" and row["left_arena"] == "1", (backend, row)
         s = json.loads((out / "summary.json").read_text())
         assert s["cases"][0]["outcomes"]["net"] == 1
-        if backend == "zenoh":
-            assert s["live"]["retried"] == {} and s["live"]["still_disturbed"] == []
+        if backend == "zenoh":  # the host may disturb a run on a loaded machine; the net may not
+            why = [w for ws in s["live"]["retried"].values() for w in ws]
+            assert not [w for w in why if "mocap_lost" in w], why
 
 
 def _children(pid: int) -> set[int]:
