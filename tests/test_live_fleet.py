@@ -329,6 +329,56 @@ def test_data_cut_lands_with_regular_controller(arena):
 
 
 @pytest.mark.live
+def test_data_cut_of_8_s_lands_then_flies_again_after_the_gate_cut_the_motors(arena):
+    """`arena inject data-loss v01 --for 8`: the ground station lands v01 with the regular
+    controller (Sec. III) and stops commanding it; v01's own entry gate then cuts its motors on
+    the floor (no commands: command timeout; its last update over 2 s old: gate_update_age).
+    Once the data link is back, the ground station flies it again from motors_off."""
+    _fly(arena, 2, "hover")
+    t0 = arena.clock("v01")
+    fault_board.inject(arena.session, arena.arena, "data_loss", "v01", 8.0, source="test")
+    arena.wait(lambda: arena.truth["v01"][-1].z == 0.0, 15.0, "v01 landed")
+    arena.wait(
+        lambda: arena.entered("v01", "motors_off", t0, "gate_update_age"),
+        30.0,
+        "v01 reporting again, its gate having cut its motors on the floor",
+    )
+    assert not arena.entered("v01", "crash_landing", t0)  # landed by the ground station
+    arena.wait(lambda: arena.all_flying(["v01"]), 30.0, "v01 flying again")
+    assert arena.entered("v01", "offboard", t0, "cause_cleared")
+    assert arena.truth["v02"][-1].z > 0.7  # the other vehicle flew on
+
+
+@pytest.mark.live
+def test_a_vehicle_circling_into_the_net_is_caught_falls_and_stays_down(arena):
+    """v01's circle (radius 1.2 m about a centre 1.2 m short of its pad at x = -3 m) reaches
+    x = -5.4 m, through the net. The ground station finds it outside the arena volume and
+    sends the mocap-lost flag, so its fail-safe takes over; the net catches it, it falls, and it
+    stays down, not commanded, while v02 circles on. It is never offboard in the net."""
+    ids = _fly(arena, 2, "circle", offboard_args=("--radius", "1.2"))
+    t0 = arena.clock("v01")
+
+    def in_net():
+        return next((s for s in arena.truth["v01"] if abs(s.x) >= 5.0 - 1e-9), None)
+
+    arena.wait(in_net, 30.0, "v01 in the net")
+    caught = in_net()
+    assert caught.x == -5.0
+    arena.wait(lambda: arena.truth["v01"][-1].z == 0.0, 10.0, "v01 fallen to the floor")
+    assert arena.truth["v01"][-1].x == -5.0  # below where it was caught
+    assert arena.entered("v01", "emergency_hover", t0, "mocap_lost")  # the ground's flag
+    arena.holds(
+        lambda: arena.truth["v01"][-1].z == 0.0 and arena.tel["v01"].phase != "offboard",
+        ["v01"],
+        3.0,
+        "v01 stays down, off offboard control",
+    )
+    late = [x for x in arena.tel_history["v01"] if x.t >= caught.t and x.phase == "offboard"]
+    assert late == [], late[:3]
+    assert arena.all_flying([ids[1]])
+
+
+@pytest.mark.live
 def test_offboard_killed_and_restarted_takes_the_fleet_back(arena):
     ids = _fly(arena, 2, "hover")
     t0 = {v: arena.clock(v) for v in ids}
@@ -617,13 +667,17 @@ def test_ground_stage_machine_takeoff_mission_data_loss_landing():
     tr = g.add("v01", 0.0)
     assert tuple(g.gs["home"][tr.index]) == (-3.0, -3.0) and g.stage("v01") == "wait"
     frames, upd, due = np.zeros((1, 9)), np.zeros((1, 10)), np.zeros(1, dtype=np.bool_)
-    state = {"t": 0.0, "z": 0.0}
+    state = {"t": 0.0, "z": 0.0, "goal": 0.0}
 
     def run(seconds, phase=None, reason="none"):
         cmds = []
         end = state["t"] + seconds
         while state["t"] < end:
             t = state["t"]
+            # it climbs and sinks at 0.5 m/s towards its goal height: a teleport would read as a
+            # vehicle racing out of control
+            step = state["goal"] - state["z"]
+            state["z"] += max(-0.0025, min(0.0025, step))
             frames[0] = (tr.index, t, -3.0, -3.0, state["z"], 1.0, 0.0, 0.0, 0.0)
             g.ingest(frames, 1, t, upd, due)
             if phase is not None:
@@ -637,15 +691,15 @@ def test_ground_stage_machine_takeoff_mission_data_loss_landing():
     assert g.stage("v01") == "wait"
     cmds = run(0.2, "idle")
     assert g.stage("v01") == "takeoff" and cmds and all(c[4] == 1.0 for c in cmds)
-    state["z"] = 1.0
+    state["goal"] = 1.0
     run(2.0, "offboard")
     assert g.stage("v01") == "mission"
     assert tuple(g.mission["p0"][tr.index]) == (-3.0, -3.0, 1.0)
     run(1.2)  # telemetry stops: the data channel is lost
     assert g.stage("v01") == "landing"
     assert g.mission["v"][tr.index][2] < 0.0  # a normal descent, commands still flowing
-    state["z"] = 0.0
-    cmds = run(0.3)
+    state["goal"] = 0.0
+    cmds = run(2.3)
     assert g.stage("v01") == "landed" and cmds[-1][0] == 0.0  # motors to idle on the floor
     run(0.5)
     assert g.stage("v01") == "grounded" and run(0.5) == []  # no more commands: it idles
