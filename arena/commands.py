@@ -457,6 +457,28 @@ def cmd_up(args) -> int:
     )
 
 
+def cmd_credentials(args) -> int:
+    from channels import credentials
+    from channels.identity import hosted_ids
+
+    hosts = []
+    for item in args.host or []:
+        first, _, count = item.partition(":")
+        vehicle_id(first, "--host")
+        if not count.isdigit() or not 1 <= int(count) <= 1000:
+            raise _usage(f"--host {item!r}: expected FIRST:COUNT, e.g. v01:16")
+        hosts.append(hosted_ids(first, int(count)))
+    try:
+        store = credentials.ensure(args.state_dir, hosts)
+    except (credentials.CredentialError, OSError) as exc:
+        raise _usage(f"--state-dir: {exc}") from None
+    print(f"{len(store.users)} users in {store.path} (passwords in users.json, owner-only)")
+    for c in sorted(store.users.values(), key=lambda c: (c.role, c.user)):
+        ids = f"  {c.ids[0]}..{c.ids[-1]}" if len(c.ids) > 1 else ""
+        print(f"  {c.role:<9} {c.user}{ids}")
+    return 0
+
+
 def cmd_compile(args) -> int:
     from arena import launcher
 
@@ -628,6 +650,24 @@ def register(sub) -> None:
     _model_option(p, seed=True)
     add_access_options(p)
     p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser(
+        "credentials",
+        help="create the arena's users (on first use) and list them",
+        description="Create the users of every role in the state directory if they are missing "
+        "(`arena up` does so itself), add vehicle hosts, and list them (never the passwords). "
+        "A router knows the users it was started with.",
+    )
+    p.add_argument(
+        "--host",
+        action="append",
+        metavar="FIRST:COUNT",
+        help="a vehicle host's user, e.g. v01:16 for `arena vehicle --id v01 --count 16` "
+        "(repeatable)",
+    )
+    p.add_argument("--state-dir", metavar="DIR", default=None, help="default $ARENA_STATE_DIR, "
+                   "else ~/.local/state/zenoh-arena")  # fmt: skip
+    p.set_defaults(func=cmd_credentials)
 
     p = sub.add_parser(
         "compile",

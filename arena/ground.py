@@ -181,8 +181,12 @@ class Ground:
 
     def _reset(self, tr: Track, t: float) -> None:
         i = tr.index
-        self.ob[i] = offboard.OFFBOARD_STATE.new(1)[0]  # sequence numbers from 0: each lease
-        self.mission[i] = offboard.MISSION.new(1)[0]  # counts its own (vehicle.host.grant)
+        # a fresh estimate and mission; the sequence numbers go on: the vehicle counts them per
+        # lease (vehicle.host.grant), and its lease outlives our view of its token
+        seqs = int(self.ob["cmd_seq"][i]), int(self.ob["upd_seq"][i])
+        self.ob[i] = offboard.OFFBOARD_STATE.new(1)[0]
+        self.ob["cmd_seq"][i], self.ob["upd_seq"][i] = seqs
+        self.mission[i] = offboard.MISSION.new(1)[0]
         gs = self.gs[i]
         gs["stage"], gs["t_stage"] = stages.WAIT, t
         gs["t_heard"], gs["phase"], gs["calibrating"] = -math.inf, stages.NO_PHASE, False

@@ -151,9 +151,10 @@ class Store:
         c = self.users.get(user)
         if c is None:
             what = f"vehicles {', '.join(ids or [])}" if role == "vehicle" else f"role {role}"
+            add = f" --host {ids[0]}:{len(ids)}" if role == "vehicle" and ids else ""
             raise CredentialError(
-                f"no credential for {what} in {self.path} (`arena up` or `arena credentials "
-                "init` creates them; a router knows only those it was started with)"
+                f"no credential for {what} in {self.path}: `arena credentials{add}` creates it "
+                "(then restart the router: it knows the users it was started with)"
             )
         return c
 

@@ -84,7 +84,7 @@ class Hosts:
         self.procs: list[subprocess.Popen] = []
         # one state directory for both hosts (as a copy of it on each would be): the routers
         # link as its `router` user, every process finds its own credential
-        self.state = credentials.ensure(tmp / "state").path
+        self.state = credentials.ensure(tmp / "state", hosts=[["v01", "v02", "v03"]]).path
         self.env = {**os.environ, credentials.STATE_ENV: str(self.state)}
 
     def sh(self, *cmd: str) -> None:
@@ -156,6 +156,11 @@ class Hosts:
 
 @pytest.fixture
 def hosts(tmp_path):
+    import io
+
+    from arena.launcher import compile_kernels
+
+    compile_kernels(io.StringIO())  # once, before the processes race to do it
     h = Hosts(tmp_path)
     try:
         h.up()
@@ -281,7 +286,8 @@ def test_veth_cut_sends_every_far_vehicle_into_the_failsafe_and_back(hosts, tmp_
         since = {(t, d, r) for s in samples for t, _, d, r in s["tr"] if t >= vt_cut - 0.02}
         assert any(d == "offboard" and r == "cause_cleared" for _, d, r in since), (vid, since)
         assert not any(d in ("idle", "motors_off") for _, d, _ in since), (vid, since)
-    assert all(s["z"] > 0.2 for s in lat.values()), lat  # caught in the air, not on the floor
+    heights = {v: (s["t"], s["z"], s["phase"], s["tr"][-4:]) for v, s in lat.items()}
+    assert all(s["z"] > 0.2 for s in lat.values()), heights  # caught in the air, not on the floor
 
     # --- cut for good: they land and go idle on the floor
     probe.wait(_flying(n), 30.0, "the fleet flying again")
