@@ -472,6 +472,12 @@ def cmd_credentials(args) -> int:
         store = credentials.ensure(args.state_dir, hosts)
     except (credentials.CredentialError, OSError) as exc:
         raise _usage(f"--state-dir: {exc}") from None
+    if args.zenohd:
+        from channels.session import zenohd_config
+
+        path = store.path / "zenohd.json5"
+        credentials.write_private(path, zenohd_config(store, _endpoints(args.zenohd, "zenohd")))
+        print(f"zenohd configuration in {path} (zenohd -c {path})")
     print(f"{len(store.users)} users in {store.path} (passwords in users.json, owner-only)")
     for c in sorted(store.users.values(), key=lambda c: (c.role, c.user)):
         ids = f"  {c.ids[0]}..{c.ids[-1]}" if len(c.ids) > 1 else ""
@@ -664,6 +670,12 @@ def register(sub) -> None:
         metavar="FIRST:COUNT",
         help="a vehicle host's user, e.g. v01:16 for `arena vehicle --id v01 --count 16` "
         "(repeatable)",
+    )
+    p.add_argument(
+        "--zenohd",
+        metavar="ENDPOINT",
+        default=None,
+        help="also write zenohd.json5: the stock zenohd as this arena's router, listening here",
     )
     p.add_argument("--state-dir", metavar="DIR", default=None, help="default $ARENA_STATE_DIR, "
                    "else ~/.local/state/zenoh-arena")  # fmt: skip

@@ -137,7 +137,7 @@ def permissions(c: Credential) -> list[Allow]:
 
 def router_acl(store: Store, linked: list[str] = ()) -> dict:
     """The router's ``access_control`` configuration for every user of ``store``, and for the
-    routers this one links to (by their Zenoh ids ``linked``: channels.session.router_id)."""
+    routers this one links to (by their Zenoh ids ``linked``: channels.session.hub_id)."""
     rules, subjects, policies = [], [], []
     if linked:
         rules.append(

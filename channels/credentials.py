@@ -135,8 +135,8 @@ class Store:
                 for c in self.users.values()
             }
         }
-        _write_private(self.users_json, json.dumps(doc, indent=1) + "\n")
-        _write_private(
+        write_private(self.users_json, json.dumps(doc, indent=1) + "\n")
+        write_private(
             self.dictionary, "".join(f"{c.user}:{c.password}\n" for c in self.users.values())
         )
 
@@ -159,7 +159,7 @@ class Store:
         return c
 
 
-def _write_private(path: Path, text: str) -> None:
+def write_private(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
         os.fchmod(fd, 0o600)

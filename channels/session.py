@@ -149,27 +149,58 @@ def router_config(
     listen, connect = _endpoints(listen), _endpoints(connect) if connect else []
     cfg = make_config("router", connect=connect or None, listen=listen)
     if store is not None:
-        from channels.access import router_acl
-
-        peer = store.users["router"]
-        _set(cfg, "transport/auth/usrpwd/dictionary_file", str(store.dictionary))
-        _set(cfg, "transport/auth/usrpwd/user", peer.user)
-        _set(cfg, "transport/auth/usrpwd/password", peer.password)
-        # the router a link is opened to authenticates nobody back: it is known by its id,
-        # which only holders of the router password can compute from its endpoint
-        _set(cfg, "id", router_id(peer.password, listen[0]))
-        linked = [router_id(peer.password, ep) for ep in connect]
-        _set(cfg, "access_control", router_acl(store, linked))
+        for key, value in secured_router(store, linking=bool(connect)).items():
+            _set(cfg, key, value)
     return cfg
 
 
-def router_id(secret: str, endpoint: str) -> str:
-    """The Zenoh id of the arena's router listening on ``endpoint``: 16 hex digits derived from
-    the router user's password (no leading zero, as Zenoh asks)."""
+def secured_router(store: Store, linking: bool = False) -> dict[str, Any]:
+    """The configuration keys that make a router admit only the users of ``store`` and enforce
+    their access control (for our router, or a stock ``zenohd``: :func:`zenohd_config`).
+
+    A link between routers is authenticated one way: the router that links (a second host's,
+    ``linking``) is the user ``router`` of the one it links to, the hub; the hub is known to it
+    by the hub's id, which only holders of the router password can compute."""
+    from channels.access import router_acl
+
+    peer = store.users["router"]
+    out: dict[str, Any] = {
+        "transport/auth/usrpwd/dictionary_file": str(store.dictionary),
+        "transport/auth/usrpwd/user": peer.user,
+        "transport/auth/usrpwd/password": peer.password,
+    }
+    if linking:
+        out["access_control"] = router_acl(store, [hub_id(peer.password)])
+    else:
+        out["id"] = hub_id(peer.password)
+        out["access_control"] = router_acl(store)
+    return out
+
+
+def zenohd_config(store: Store, listen: list[str]) -> str:
+    """A JSON5 configuration for the stock ``zenohd`` as the arena's hub router: the same users
+    and access control as `arena router` (``zenohd -c FILE``)."""
+    doc: dict[str, Any] = {
+        "mode": "router",
+        "listen": {"endpoints": _endpoints(listen)},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+    for key, value in secured_router(store).items():
+        node = doc
+        *path, leaf = key.split("/")
+        for part in path:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return json.dumps(doc, indent=1) + "\n"
+
+
+def hub_id(secret: str) -> str:
+    """The Zenoh id of an arena's hub router (one that other routers link to): 16 hex digits
+    derived from the router user's password (no leading zero, as Zenoh asks)."""
     import hashlib
     import hmac
 
-    digest = hmac.new(secret.encode(), endpoint.encode(), hashlib.sha256).hexdigest()
+    digest = hmac.new(secret.encode(), b"zenoh-arena hub router", hashlib.sha256).hexdigest()
     return "1" + digest[:15]
 
 

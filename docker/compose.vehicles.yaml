@@ -6,12 +6,20 @@
 # (`--id auto`); the offset defaults to 16, so v17..v28 here never repeat the ground's v01..v16 and
 # land on their own spawn pads (32 in all). A third host needs its own offset: ARENA_ID_OFFSET=32
 # GROUND_HOST=... docker compose ... (ids v33.., sharing pads with v01..).
+# Secure: this host uses a copy of the ground station's state directory (its users: the router
+# links to the ground's as the user `router`), bind-mounted from ARENA_STATE_DIR.
 name: zenoh-arena-air
+
+x-state: &state
+  volumes: ["${ARENA_STATE_DIR:?copy the ground station's state directory here and name it}:/state:ro"]
 
 services:
   router:
     image: zenoh-arena:latest
     command: ["arena", "router", "--listen", "tcp/0.0.0.0:7447", "--connect", "tcp/${GROUND_HOST:?set GROUND_HOST to the ground station host}:7447"]
+    environment:
+      ARENA_STATE_DIR: /state
+    <<: *state
     restart: unless-stopped
 
   vehicle:
@@ -22,5 +30,7 @@ services:
     command: ["arena", "vehicle", "--id", "auto", "--connect", "tcp/router:7447"]
     environment:
       ARENA_ID_OFFSET: "${ARENA_ID_OFFSET:-16}"
+      ARENA_STATE_DIR: /state
+    <<: *state
     depends_on: ["router"]
     restart: unless-stopped

@@ -8,12 +8,32 @@
 #   compose.ground.yaml  publish the router's 7447 so a second host (compose.vehicles.yaml) can link
 # The image is built by the mocap service (always ours), not the router, so an override can swap
 # the router's image without inheriting a build section.
+# Secure: the one-shot `credentials` service creates the arena's users in the volume `state`
+# (mounted at /state in every service, ARENA_STATE_DIR), and every role finds its own there; the
+# router admits only them. `docker compose exec offboard arena inject ...` finds them too.
 name: zenoh-arena
 
+x-state: &state
+  environment:
+    ARENA_STATE_DIR: /state
+  volumes: ["state:/state"]
+
+x-after-credentials: &after-credentials
+  credentials:
+    condition: service_completed_successfully
+
 services:
+  credentials:
+    image: zenoh-arena:latest
+    command: ["arena", "credentials", "--zenohd", "tcp/0.0.0.0:7447"]
+    <<: *state
+    restart: "no"
+
   router:
     image: zenoh-arena:latest
     command: ["arena", "router", "--listen", "tcp/0.0.0.0:7447"]
+    <<: *state
+    depends_on: *after-credentials
     restart: unless-stopped
 
   mocap:
@@ -22,18 +42,21 @@ services:
       dockerfile: docker/Dockerfile
     image: zenoh-arena:latest
     command: ["arena", "mocap", "--connect", "tcp/router:7447"]
+    <<: *state
     depends_on: ["router"]
     restart: unless-stopped
 
   offboard:
     image: zenoh-arena:latest
     command: ["arena", "offboard", "--mission", "circle", "--speed", "1.0", "--connect", "tcp/router:7447"]
+    <<: *state
     depends_on: ["router"]
     restart: unless-stopped
 
   dashboard:
     image: zenoh-arena:latest
     command: ["arena", "dashboard", "--host", "0.0.0.0", "--port", "8080", "--connect", "tcp/router:7447"]
+    <<: *state
     depends_on: ["router"]
     ports: ["127.0.0.1:8080:8080"]
     restart: unless-stopped
@@ -41,5 +64,9 @@ services:
   vehicle:
     image: zenoh-arena:latest
     command: ["arena", "vehicle", "--id", "auto", "--connect", "tcp/router:7447"]
+    <<: *state
     depends_on: ["router"]
     restart: unless-stopped
+
+volumes:
+  state: {}

@@ -5,8 +5,10 @@
 # command as its arguments (zenohd's own flags: -l/--listen, -e/--connect, --no-multicast-scouting;
 # the REST plugin stays off unless --rest-http-port is given). Every other service is unchanged: they
 # connect as clients to tcp/router:7447 and need nothing from the router but routing (the fault list
-# is answered by the mocap and offboard services, not by the router).
+# is answered by the mocap and offboard services, not by the router). Secure as `arena router`:
+# zenohd reads the configuration the `credentials` service writes (/state/zenohd.json5: the users'
+# dictionary and the access control generated from the key schema).
 services:
   router:
     image: eclipse/zenoh:1.10.2
-    command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
+    command: ["-c", "/state/zenohd.json5", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]

@@ -251,6 +251,7 @@ def test_arena_up_restarts_a_dead_router_mocap_and_ground_station(tmp_path, aren
     try:
         wait_for(lambda: "all 2 vehicles in offboard flight" in text(), 120.0, "up", details=text)
         arena.observe()
+        arena.wait(lambda: arena.all_flying(ids), 30.0, "the test sees the fleet fly")
         for role in ("router", "mocap", "offboard"):
             os.kill(_child_pid(role, arena.port), signal.SIGKILL)
             wait_for(

@@ -97,8 +97,17 @@ def test_compose_services_and_commands_are_real_arena_subcommands():
     assert {"router", "mocap", "offboard", "dashboard", "vehicle"} <= set(services)
     for name, svc in services.items():
         args = arena_args(name, svc["command"])
-        if args is not None and name != "router":
+        if args is not None and name not in ("router", "credentials"):
             assert args.connect == "tcp/router:7447", name
+            assert not args.insecure, name
+    # secure: every role finds its credential in the state volume the one-shot service fills
+    for name, svc in services.items():
+        assert svc["environment"]["ARENA_STATE_DIR"] == "/state", name
+        assert "state:/state" in svc["volumes"], name
+    assert arena_args("credentials", services["credentials"]["command"]).zenohd
+    after = services["router"]["depends_on"]["credentials"]["condition"]
+    assert after == "service_completed_successfully"
+    assert "state" in doc["volumes"]
     # one image for every role, built once, by a service that is ours in every variant (an
     # override swapping the router's image must not inherit a build section)
     images = {svc.get("image") for svc in services.values()}
@@ -108,7 +117,7 @@ def test_compose_services_and_commands_are_real_arena_subcommands():
     # only the dashboard is published, on loopback; a second host needs compose.ground.yaml
     published = {n: svc["ports"] for n, svc in services.items() if "ports" in svc}
     assert published == {"dashboard": ["127.0.0.1:8080:8080"]}
-    assert "environment" not in services["vehicle"]  # ground replicas: v01, v02, ...
+    assert "ARENA_ID_OFFSET" not in services["vehicle"]["environment"]  # replicas: v01, v02, ...
 
 
 def test_vehicle_replicas_get_distinct_ids_without_editing():
@@ -179,10 +188,14 @@ def test_zenohd_override_runs_the_stock_router_of_our_zenoh_version():
     listen = [cmd[i + 1] for i, a in enumerate(cmd) if a in ("-l", "--listen")]
     assert listen and set(listen) <= {"tcp/0.0.0.0:7447", "tcp/[::]:7447"}, listen
     assert not any(a in ("-e", "--connect") for a in cmd)
+    # secure as ours: the configuration the credentials service writes, in the state volume
+    conf = cmd[cmd.index("-c") + 1]
+    credentials = arena_args("credentials", base["credentials"]["command"])
+    assert conf == "/state/zenohd.json5" and credentials.zenohd == "tcp/0.0.0.0:7447"
     # the clients' endpoint is the service name and the port zenohd listens on
     for name, svc in base.items():
         args = arena_args(name, svc["command"])
-        if args is not None and name != "router":
+        if args is not None and name not in ("router", "credentials"):
             assert args.connect == "tcp/router:7447", name
 
 
