@@ -269,7 +269,6 @@ def cmd_inject(args) -> int:
     if kind == "list":
         s = _tool_session(args, "operator")
         try:
-            time.sleep(0.2)
             fl = fault_board.fetch_faults(s, arena, timeout=1.0)
         finally:
             s.close()
@@ -307,6 +306,12 @@ def cmd_inject(args) -> int:
         raise _usage(str(exc)) from None
     s = _tool_session(args, "operator")
     try:
+        if isinstance(ev, faults.Fault) and ev.target:
+            from channels import keys
+            from channels import session as zs
+
+            if not zs.alive_keys(s, keys.alive(arena, "vehicle", ev.target), 1.0):
+                raise _usage(f"no vehicle {ev.target!r} is alive in arena {arena}")
         heard = fault_board.publish(s, arena, ev, wait=2.0)  # wait for the routes, then put
         time.sleep(0.05)
     finally:
@@ -325,37 +330,38 @@ def cmd_inject(args) -> int:
 # ------------------------------------------------------------------------------------- status
 
 
-def fleet_status(session, arena: str, listen_s: float = 0.4) -> list[dict]:
-    """Vehicles alive (liveliness), each with its latest telemetry (if any within listen_s)."""
+def fleet_status(session, arena: str, listen_s: float = 0.3) -> list[dict]:
+    """Vehicles alive (liveliness), each with its latest telemetry: heard within ``listen_s``, or
+    sooner once every live vehicle has been heard (telemetry comes at >= 30 Hz)."""
     import zenoh
 
     from channels import keys
     from channels import messages as msg
 
     sub = session.declare_subscriber(keys.telemetry(arena, "*"), zenoh.handlers.RingChannel(4096))
-    ids = []
+    t_end = time.monotonic() + listen_s
+    ids = set()
     for rep in session.liveliness().get(keys.alive(arena, "vehicle", "*"), timeout=1.0):
         if rep.ok is not None:
             try:
                 role, vid = keys.parse_alive(rep.ok.key_expr)
             except ValueError:
                 continue
-            ids.append(vid)
-    time.sleep(listen_s)
+            ids.add(vid)
     latest: dict[str, msg.Telemetry] = {}
-    while (s := sub.try_recv()) is not None:
-        try:
-            t = msg.decode(s.payload.to_bytes(), msg.Telemetry)
-        except msg.RejectedMessage:
-            continue
-        if t.id not in latest or t.seq > latest[t.id].seq:
-            latest[t.id] = t
+    while True:
+        while (s := sub.try_recv()) is not None:
+            try:
+                t = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+            except msg.RejectedMessage:
+                continue
+            if t.id not in latest or t.seq > latest[t.id].seq:
+                latest[t.id] = t
+        if ids <= latest.keys() or time.monotonic() >= t_end:
+            break
+        time.sleep(0.005)
     sub.undeclare()
-    rows = []
-    for vid in sorted(set(ids)):
-        t = latest.get(vid)
-        rows.append(dict(id=vid, telemetry=t))
-    return rows
+    return [dict(id=vid, telemetry=latest.get(vid)) for vid in sorted(ids)]
 
 
 def _fmt_age(a: float) -> str:
@@ -371,8 +377,17 @@ def shown_reason(reason: str) -> str:
     return "-" if reason in SILENT_REASONS else reason
 
 
+def shown_owner(t) -> str:
+    """The owner column: the ground station whose lease the vehicle obeys, with the lease's
+    epoch (leases granted since power-on), or "-"."""
+    return f"{t.owner}#{t.lease_epoch}" if t.owner else "-"
+
+
 def format_status(rows: list[dict]) -> str:
-    head = f"{'id':<10} {'phase':<16} {'reason':<16} {'cmd age':>9} {'upd age':>9}  position"
+    head = (
+        f"{'id':<10} {'phase':<16} {'reason':<16} {'owner':<12} {'cmd age':>9} {'upd age':>9}"
+        "  position"
+    )
     lines = [head]
     for r in rows:
         t = r["telemetry"]
@@ -380,8 +395,9 @@ def format_status(rows: list[dict]) -> str:
             lines.append(f"{r['id']:<10} {'(no telemetry)':<16}")
             continue
         lines.append(
-            f"{r['id']:<10} {t.phase:<16} {shown_reason(t.reason):<16} {_fmt_age(t.cmd_age):>9} "
-            f"{_fmt_age(t.update_age):>9}  ({t.x:+.2f}, {t.y:+.2f}, {t.z:+.2f})"
+            f"{r['id']:<10} {t.phase:<16} {shown_reason(t.reason):<16} {shown_owner(t):<12} "
+            f"{_fmt_age(t.cmd_age):>9} {_fmt_age(t.update_age):>9}  "
+            f"({t.x:+.2f}, {t.y:+.2f}, {t.z:+.2f})"
         )
     return "\n".join(lines)
 
@@ -390,7 +406,6 @@ def format_status(rows: list[dict]) -> str:
 def cmd_status(args) -> int:
     s = _tool_session(args, "observer")
     try:
-        time.sleep(0.2)
         rows = fleet_status(s, _arena_name(args.arena))
     finally:
         s.close()
@@ -405,6 +420,8 @@ def cmd_status(args) -> int:
                 d.update(
                     phase=t.phase,
                     reason=t.reason,
+                    owner=t.owner or None,
+                    lease_epoch=t.lease_epoch,
                     cmd_age=t.cmd_age,
                     update_age=t.update_age,
                     x=t.x,

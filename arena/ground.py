@@ -11,8 +11,9 @@ calibration, take off vertically from where it lies, fly its mission about its p
 
 A vehicle obeys only its owner (channels.messages.Lease): the station asks each vehicle for a
 lease under its own id and a secret token, and commands only the vehicles whose telemetry names
-it their owner. It asks when the vehicle has no owner or its owner's liveliness token has gone,
-or always with ``take_over``; a vehicle another live ground station owns is left alone.
+it their owner with its lease's tag. It asks when the vehicle has no owner, its owner's
+liveliness token has gone, or its owner is an earlier station of the same id, or always with
+``take_over``; a vehicle another live ground station owns is left alone.
 """
 
 from __future__ import annotations
@@ -123,6 +124,7 @@ class Ground:
         self.spec = spec or MissionSpec()
         self.owner = owner
         self.token = secrets.randbelow(2**62 - 1) + 1
+        self.tag = msg.lease_tag(self.token)
         self.take_over = take_over
         self.grounds_alive: set[str] = set()  # ground stations whose token is alive
         self.tracks: dict[str, Track] = {}
@@ -200,7 +202,14 @@ class Ground:
             self.gs["stage"][tr.index], self.gs["t_stage"][tr.index] = stages.WAIT, t
 
     def heard(
-        self, vid: str, phase: str, reason: str, t: float, owner: str = "", epoch: int = 0
+        self,
+        vid: str,
+        phase: str,
+        reason: str,
+        t: float,
+        owner: str = "",
+        epoch: int = 0,
+        tag: int | None = None,
     ) -> Track:
         """The vehicle's telemetry arrived at t: what it says of itself (discovered if new)."""
         tr = self.tracks.get(vid) or self.add(vid, t)
@@ -210,12 +219,12 @@ class Ground:
             gs["phase"] = PHASES.index(phase) if phase in PHASES else stages.NO_PHASE
             gs["calibrating"] = reason == "calibrating"
             tr.reason = reason
-            self._owner(tr, owner, epoch, t)
+            self._owner(tr, owner, epoch, self.tag if tag is None else tag, t)
         return tr
 
-    def _owner(self, tr: Track, owner: str, epoch: int, t: float) -> None:
+    def _owner(self, tr: Track, owner: str, epoch: int, tag: int, t: float) -> None:
         tr.owner, tr.epoch = owner, epoch
-        mine = owner == self.owner
+        mine = owner == self.owner and tag == self.tag
         if self.owned[tr.index] and not mine:  # taken over: it starts from scratch if it returns
             self.gs["stage"][tr.index], self.gs["t_stage"][tr.index] = stages.WAIT, t
         self.owned[tr.index] = mine
@@ -227,7 +236,8 @@ class Ground:
         for tr in self.by_index:
             if not tr.present or self.owned[tr.index] or t - tr.t_asked < LEASE_RETRY:
                 continue
-            if self.take_over or not tr.owner or tr.owner not in self.grounds_alive:
+            others = tr.owner and tr.owner != self.owner and tr.owner in self.grounds_alive
+            if self.take_over or not others:
                 tr.t_asked = t
                 out.append(
                     (tr, msg.Lease(owner=self.owner, token=self.token, take_over=self.take_over))

@@ -116,7 +116,7 @@ def run(
     tels = zs.queue_subscriber(session, keys.telemetry(arena, "*"), 16384)
     alive = zs.liveliness_subscriber(session, keys.alive(arena, "vehicle", "*"))
     grounds = zs.liveliness_subscriber(session, keys.alive(arena, "offboard", "*"))
-    faults = fault_board.FaultBoard(session, arena, serve=True)
+    faults = fault_board.FaultBoard(session, arena, serve=True, name=f"offboard {gid}")
     token = zs.declare_alive(session, keys.alive(arena, "offboard", gid))
     warm_up(g, frames, upd, due)
     warm_up_link()
@@ -192,7 +192,10 @@ def run(
                     continue
                 known = g.tracks.get(tel.id)
                 if known is None or known.present:  # a new one is discovered by its telemetry
-                    attach(g.heard(tel.id, tel.phase, tel.reason, t, tel.owner, tel.lease_epoch))
+                    tr = g.heard(
+                        tel.id, tel.phase, tel.reason, t, tel.owner, tel.lease_epoch, tel.lease_tag
+                    )
+                    attach(tr)
             n = 0
             tracks = g.tracks
             while n < FRAMES_PER_TICK - 256 and (s := poses.try_recv()) is not None:

@@ -71,6 +71,8 @@ class Hosted:
     transitions: list = field(default_factory=list)
     owner: str = ""  # the ground station whose lease it obeys
     epoch: int = 0  # leases granted since start
+    tag: int = 0  # messages.lease_tag of the lease's token
+    t_granted: float = -math.inf  # when (own clock)
     refused: int = 0  # lease requests refused (another owner is alive)
 
 
@@ -130,6 +132,7 @@ def telemetry(
         transitions=h.transitions,
         owner=h.owner,
         lease_epoch=h.epoch,
+        lease_tag=h.tag,
         foreign=int(v["foreign"]),
     )
 
@@ -202,7 +205,14 @@ class VehicleProcess:
         self.tel_pubs = [self.links.get(vid, "telemetry") for vid in ids]
         self.batch_pub = zs.stream_publisher(session, keys.batch(arena, ids[0], "truth"))
         self.owner_watch = zs.liveliness_subscriber(session, keys.alive(arena, "offboard", "*"))
-        self.faults = fault_board.FaultBoard(session, arena, serve=False)
+        powered = {h.vid: h for h in self.hosted}
+        self.faults = fault_board.FaultBoard(
+            session,
+            arena,
+            serve=False,
+            local=lambda vid: vid in powered and powered[vid].alive,
+            name=f"vehicle {ids[0]}",
+        )
 
     def _on_command(self, h: Hosted):
         i, fw, fp, alive = h.index, self.fw, self.fp, self.alive
@@ -327,15 +337,18 @@ class VehicleProcess:
                 self._lease(h, req)
 
     def _lease(self, h: Hosted, req: msg.Lease) -> None:
-        mine = req.owner == h.owner
-        if not (mine or not h.owner or req.take_over or h.owner not in self.owners_alive):
+        if int(self.fw["lease"][h.index]) == req.token:
+            return  # its lease already
+        now = self.steps * host.DT
+        silent = now - max(float(self.fw["t_cmd"][h.index]), h.t_granted) > msg.LEASE_TIMEOUT
+        if not (not h.owner or req.take_over or h.owner not in self.owners_alive or silent):
             h.refused += 1
             return
-        if mine and int(self.fw["lease"][h.index]) == req.token:
-            return  # its lease already
         was = h.owner
         h.owner = req.owner
         h.epoch += 1
+        h.tag = msg.lease_tag(req.token)
+        h.t_granted = now
         host.grant(self.fw, h.index, req.token)
         how = f"taken over from {was}" if was and req.take_over else "granted"
         print(

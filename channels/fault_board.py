@@ -1,18 +1,22 @@
 """The faults over Zenoh: every service's :class:`FaultBoard`, and publishing events.
 
 A board subscribes to the fault events of its arena and keeps a :class:`channels.faults.FaultTable`
-of the faults in force, polled from the service's own loop (never in a Zenoh callback). Services
-that host one with ``serve=True`` answer the queryable ``arena/<arena>/faults`` with the active
-list, so a late joiner (a dashboard opened later, a restarted ground station) starts from the
-current faults.
+of the faults in force, polled from the service's own loop (never in a Zenoh callback). It believes
+an event only through a :class:`channels.faults.Receiver`, against the vehicles whose liveliness
+tokens it sees. Services that host one with ``serve=True`` answer the queryable
+``arena/<arena>/faults`` with the active list, so a late joiner (a dashboard opened later, a
+restarted ground station) starts from the current faults.
 """
 
 from __future__ import annotations
 
+import sys
 import time
+from collections.abc import Callable
 
 import zenoh
 
+from channels import keys
 from channels import session as zs
 from channels.faults import (
     BadFault,
@@ -21,7 +25,8 @@ from channels.faults import (
     Fault,
     FaultList,
     FaultTable,
-    decode_event,
+    Receiver,
+    check_fault,
     decode_list,
     encode,
     event_key,
@@ -36,36 +41,69 @@ class FaultBoard:
     """A service's view of the faults: subscribes to events, polls from its own loop.
 
     ``serve=True`` also answers the listing queryable (drained in :meth:`poll`, never in a Zenoh
-    callback). On start it asks any other board for the current list (late joiner).
+    callback). On start it asks any other board for the current list (late joiner). ``local``
+    says which vehicles of this very process are alive (a vehicle host's own tokens); the others
+    are known by their liveliness tokens. ``name`` labels its log lines.
     """
 
-    def __init__(self, session, arena: str, serve: bool = False, fetch: bool = True):
+    def __init__(
+        self,
+        session,
+        arena: str,
+        serve: bool = False,
+        fetch: bool = True,
+        local: Callable[[str], bool] | None = None,
+        name: str = "",
+    ):
         self.session = session
         self.arena = arena
         self.table = FaultTable()
-        self.rejected = 0
-        self._sub = session.declare_subscriber(events_key(arena), zenoh.handlers.FifoChannel(256))
+        self.vehicles: set[str] = set()  # alive, by their tokens
+        self._local = local
+        label = f"arena {name}: " if name else "arena: "
+        self.receiver = Receiver(arena, log=lambda text: print(label + text, file=sys.stderr))
+        # a ring: a flood of events must never block the session's other traffic
+        self._sub = session.declare_subscriber(events_key(arena), zenoh.handlers.RingChannel(256))
+        self._alive = zs.liveliness_subscriber(session, keys.alive(arena, "vehicle", "*"))
         self._q = (
             session.declare_queryable(list_key(arena), zenoh.handlers.FifoChannel(64))
             if serve
             else None
         )
         if fetch:
-            for f in fetch_faults(session, arena, timeout=0.5):
+            self._drain_alive()
+            for f in fetch_faults(session, arena, timeout=0.5, live=self.live):
                 self.table.apply(f)
+
+    @property
+    def rejected(self) -> int:
+        return self.receiver.rejected + self.table.full
+
+    def live(self, vid: str) -> bool:
+        """Is vehicle ``vid`` alive in the arena (a fault may target it)?"""
+        return vid in self.vehicles or (self._local is not None and self._local(vid))
+
+    def _drain_alive(self) -> None:
+        while (s := self._alive.try_recv()) is not None:
+            try:
+                _, vid = keys.parse_alive(s.key_expr, self.arena)
+            except ValueError:
+                continue
+            if zs.is_put(s):
+                self.vehicles.add(vid)
+            else:
+                self.vehicles.discard(vid)
 
     def poll(self) -> bool:
         """Drain events and queries; True if the active set changed."""
         v0 = self.table.version
-        while True:
-            s = self._sub.try_recv()
-            if s is None:
-                break
-            try:
-                self.table.apply(decode_event(s.payload.to_bytes()))
-            except BadFault:
-                self.rejected += 1
-        self.table.expire()
+        self._drain_alive()
+        now = time.time()
+        while (s := self._sub.try_recv()) is not None:
+            ev = self.receiver.accept(s.key_expr, s.payload.to_bytes(), now, self.live)
+            if ev is not None:
+                self.table.apply(ev)
+        self.table.expire(now)
         if self._q is not None:
             while True:
                 q = self._q.try_recv()
@@ -81,7 +119,7 @@ class FaultBoard:
         return self.table.version != v0
 
     def close(self) -> None:
-        for h in (self._sub, self._q):
+        for h in (self._sub, self._alive, self._q):
             if h is not None:
                 try:
                     h.undeclare()
@@ -89,8 +127,11 @@ class FaultBoard:
                     pass
 
 
-def fetch_faults(session, arena: str, timeout: float = 1.0) -> list[Fault]:
-    """The union of the active lists of every board that answers (late-joiner view)."""
+def fetch_faults(
+    session, arena: str, timeout: float = 1.0, live: Callable[[str], bool] = lambda vid: True
+) -> list[Fault]:
+    """The union of the active lists of every board that answers (late-joiner view); a fault
+    :func:`channels.faults.check_fault` refuses (or whose target ``live`` denies) is left out."""
     out: dict[str, Fault] = {}
     now = time.time()
     try:
@@ -103,8 +144,11 @@ def fetch_faults(session, arena: str, timeout: float = 1.0) -> list[Fault]:
             except BadFault:
                 continue
             for f in lst.faults:
-                if now < f.t + f.duration:
-                    out[f.id] = f
+                try:
+                    check_fault(f, now, live, issued=False)
+                except BadFault:
+                    continue
+                out[f.id] = f
     except Exception:
         return list(out.values())
     return list(out.values())

@@ -2,9 +2,10 @@
 campaigns, the dashboard and the lockstep simulator.
 
 A fault is a typed, versioned event published on ``arena/<arena>/fault/<kind>/<target>``; it holds
-for ``duration`` seconds (from its wall-clock time ``t``) or until an explicit clear. Every service
-keeps a :class:`FaultTable` of the active faults and derives its own state from it (level-based, so
-a late or repeated event is harmless):
+for ``duration`` seconds from when it takes effect, or until an explicit clear. Every service keeps
+a :class:`FaultTable` of the active faults and derives its own state from it (level-based, so a
+late or repeated event is harmless). A service believes an event only when its key and payload
+agree, its target is alive and its times are sane, and not beyond a rate (:class:`Receiver`):
 
 =============  ===========  =====================================================================
 kind           target       effect (who applies it)
@@ -29,10 +30,12 @@ How the events travel over Zenoh is :mod:`channels.fault_board`.
 
 from __future__ import annotations
 
+import collections
+import heapq
 import math
 import time
 import uuid
-from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Annotated, Literal
 
 import msgspec
@@ -145,6 +148,8 @@ def make_fault(
         raise BadFault(f"{kind} needs a vehicle id")
     if duration is not None and not (duration > 0.0):
         raise BadFault(f"duration must be > 0 s, got {duration}")
+    if duration is not None and not (duration <= MAX_DURATION or math.isinf(duration)):
+        raise BadFault(f"duration must be at most {MAX_DURATION:g} s, got {duration:g}")
     if kind == "latency" and not (delay > 0.0 or jitter > 0.0):
         raise BadFault("latency needs --ms (and optionally --jitter-ms) > 0")
     if kind == "loss" and not (0.0 < loss <= 1.0):
@@ -193,54 +198,96 @@ def decode_list(payload: bytes) -> FaultList:
         raise BadFault(str(exc)) from None
 
 
-@dataclass
-class FaultTable:
-    """The active faults, by id; expiry by the wall clock."""
+MAX_ACTIVE = 256  # faults in force at once in one table; more are refused
+MAX_DURATION = 24 * 3600.0  # s; longer than this is "until cleared" (duration inf) or nothing
+CLOCK_SKEW = 5.0  # s: an event's time of issue must be this near the receiver's clock
+RATE, BURST = 50.0, 100  # fault events a receiver believes per second, sustained and at once
+REMEMBERED = 4096  # ids of ended faults kept, so a late copy does not bring one back
 
-    faults: dict[str, Fault] = field(default_factory=dict)
-    cleared: set[str] = field(default_factory=set)
-    version: int = 0
+
+class FaultTable:
+    """The active faults, by id and by (kind, target), with their ends in a heap.
+
+    A fault holds from its ``t`` for ``duration``; a receiver stamps ``t`` with its own clock when
+    the event arrives (:class:`Receiver`), so ``--for S`` counts from when the fault takes effect.
+    Lookups and an expiry with nothing due cost O(1): mocap asks once per vehicle per change.
+    """
+
+    def __init__(self) -> None:
+        self.faults: dict[str, Fault] = {}
+        self.by_kind: dict[tuple[str, str], dict[str, Fault]] = {}
+        self._ends: list[tuple[float, str]] = []  # (end, id), a heap
+        self.ended: collections.OrderedDict[str, None] = collections.OrderedDict()
+        self.version = 0
+        self.full = 0  # faults refused: MAX_ACTIVE in force
 
     def apply(self, ev: Event) -> None:
         if isinstance(ev, Fault):
-            if ev.id not in self.cleared and ev.id not in self.faults:
-                self.faults[ev.id] = ev
-                self.version += 1
+            if ev.id in self.ended or ev.id in self.faults:
+                return
+            if len(self.faults) >= MAX_ACTIVE:
+                self.full += 1
+                return
+            self.faults[ev.id] = ev
+            self.by_kind.setdefault((ev.kind, ev.target), {})[ev.id] = ev
+            if not math.isinf(ev.duration):
+                heapq.heappush(self._ends, (ev.t + ev.duration, ev.id))
+            self.version += 1
             return
-        drop = [
-            f.id
-            for f in self.faults.values()
-            if (not ev.id or f.id == ev.id)
-            and (not ev.kind or f.kind == ev.kind)
-            and (not ev.target or f.target == ev.target)
-        ]
         if ev.id:
-            self.cleared.add(ev.id)
+            drop = [ev.id] if ev.id in self.faults else []
+            self._forget(ev.id)
+        else:
+            drop = [
+                f.id
+                for f in self.faults.values()
+                if (not ev.kind or f.kind == ev.kind) and (not ev.target or f.target == ev.target)
+            ]
         for fid in drop:
-            self.faults.pop(fid)
-            self.cleared.add(fid)
+            self._remove(fid)
         if drop:
             self.version += 1
 
+    def _forget(self, fid: str) -> None:
+        self.ended[fid] = None
+        while len(self.ended) > REMEMBERED:
+            self.ended.popitem(last=False)
+
+    def _remove(self, fid: str) -> None:
+        f = self.faults.pop(fid, None)
+        if f is not None:
+            group = self.by_kind[(f.kind, f.target)]
+            del group[fid]
+            if not group:
+                del self.by_kind[(f.kind, f.target)]
+        self._forget(fid)
+
     def expire(self, now: float | None = None) -> bool:
         now = time.time() if now is None else now
-        gone = [f.id for f in self.faults.values() if now >= f.t + f.duration]
-        for fid in gone:
-            self.faults.pop(fid)
-            self.cleared.add(fid)
+        gone = False
+        while self._ends and self._ends[0][0] <= now:
+            _, fid = heapq.heappop(self._ends)
+            if fid in self.faults:
+                self._remove(fid)
+                gone = True
         if gone:
             self.version += 1
-        return bool(gone)
+        return gone
 
     def active(self, kind: str | None = None, target: str | None = None) -> list[Fault]:
-        return [
-            f
-            for f in self.faults.values()
-            if (kind is None or f.kind == kind) and (target is None or f.target in ("", target))
-        ]
+        if kind is None:
+            return [f for f in self.faults.values() if target is None or f.target in ("", target)]
+        if target is None:
+            return [f for (k, _), g in self.by_kind.items() if k == kind for f in g.values()]
+        out = list(self.by_kind.get((kind, ""), {}).values())
+        if target:
+            out += self.by_kind.get((kind, target), {}).values()
+        return out
 
     def any(self, kind: str, target: str | None = None) -> bool:
-        return bool(self.active(kind, target))
+        if target is None:
+            return any(k == kind for k, _ in self.by_kind)
+        return (kind, "") in self.by_kind or (kind, target) in self.by_kind
 
     def link_state(self, target: str, channel: str) -> dict:
         """What the faults say about one link ("cmd" or "data") of one vehicle."""
@@ -254,6 +301,77 @@ class FaultTable:
             if f.link in (channel, "both"):
                 loss = max(loss, f.loss)
         return dict(down=down, delay=delay, jitter=jitter, loss=loss)
+
+
+def check_fault(f: Fault, now: float, live: Callable[[str], bool], issued: bool = True) -> None:
+    """Raise :class:`BadFault` unless ``f`` is to be believed at ``now``: a fleet-wide kind has
+    no target, any other kind targets a live vehicle, and its times are finite and bounded.
+    ``issued``: ``t`` is its time of issue (near now); else it is the time it took effect at
+    another board (a late joiner's list): then not in the future and not over."""
+    if f.kind in GLOBAL_KINDS:
+        if f.target:
+            raise BadFault(f"{f.kind} is fleet-wide, it takes no target ({f.target!r} given)")
+    elif not f.target:
+        raise BadFault(f"{f.kind} needs a vehicle as its target")
+    elif not live(f.target):
+        raise BadFault(f"no vehicle {f.target!r} is alive")
+    if not math.isfinite(f.t):
+        raise BadFault(f"time {f.t!r} is not finite")
+    if not (math.isinf(f.duration) or f.duration <= MAX_DURATION):
+        raise BadFault(f"duration {f.duration:g} s is over {MAX_DURATION:g} s")
+    if f.t > now + CLOCK_SKEW or (issued and f.t < now - CLOCK_SKEW):
+        raise BadFault(f"issued at {f.t:.3f}, {f.t - now:+.1f} s from this clock")
+    if not issued and f.t + f.duration <= now:
+        raise BadFault("already over")
+
+
+class Receiver:
+    """What a service does with a fault event it hears: believe it only when the key and the
+    payload agree, :func:`check_fault` passes, and the arena is not flooding it (a token bucket of
+    RATE events/s, BURST at once). A believed fault takes effect now: its ``t`` is the receiver's
+    clock. Refusals are counted by reason (``refused``); ``log`` gets the first of each reason."""
+
+    def __init__(self, arena: str, log: Callable[[str], None] | None = None):
+        self.arena = arena
+        self.log = log
+        self.refused: collections.Counter[str] = collections.Counter()
+        self._tokens = float(BURST)
+        self._t_fill = time.monotonic()
+
+    def accept(self, key: object, payload: bytes, now: float, live: Callable[[str], bool]):
+        """The event to apply, or None (refused, counted)."""
+        mono = time.monotonic()
+        self._tokens = min(BURST, self._tokens + (mono - self._t_fill) * RATE)
+        self._t_fill = mono
+        if self._tokens < 1.0:
+            return self._refuse("flood", "over the rate limit")
+        self._tokens -= 1.0
+        try:
+            ev = decode_event(payload)
+            kind, target = keys.parse_fault(key, self.arena)
+            said = ev.kind if isinstance(ev, Fault) else "clear"
+            if kind != said or target != (ev.target or keys.FAULT_ALL):
+                raise BadFault(f"key {str(key)!r} does not say {said} {ev.target or 'all'}")
+            if isinstance(ev, Clear):
+                if ev.kind and ev.kind not in KINDS:
+                    raise BadFault(f"unknown fault kind {ev.kind!r}")
+                return ev
+            check_fault(ev, now, live)
+        except BadFault as exc:
+            return self._refuse("bad", str(exc))
+        except ValueError as exc:  # keys.parse_fault
+            return self._refuse("bad", str(exc))
+        return msgspec.structs.replace(ev, t=now)
+
+    @property
+    def rejected(self) -> int:
+        return sum(self.refused.values())
+
+    def _refuse(self, reason: str, detail: str) -> None:
+        self.refused[reason] += 1
+        if self.log is not None and self.refused[reason] == 1:
+            self.log(f"refusing fault events ({detail}); counting them")
+        return None
 
 
 def event_key(arena: str, ev: Event) -> str:

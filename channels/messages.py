@@ -9,6 +9,7 @@ applied.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from typing import Annotated
 
@@ -57,19 +58,29 @@ class Command(msgspec.Struct, frozen=True, tag="cmd"):
     schema: Schema = SCHEMA
 
 
+LEASE_TIMEOUT = 1.0  # s without a command from its owner: a vehicle's lease is free again
+
+
 class Lease(msgspec.Struct, frozen=True, tag="lease"):
     """Ground station -> vehicle: take (or keep) ownership of the vehicle.
 
-    The vehicle grants it when it has no owner, when its owner's liveliness token has gone, when
-    ``owner`` is its owner already, or when ``take_over`` says so; from then on it accepts only
-    commands and updates that carry ``token`` (each lease counts its own sequence numbers), and
-    its telemetry names the owner and the lease's epoch. Only ground stations may put leases and
-    only the vehicle may read them (channels.access), so the token stays between the two."""
+    The vehicle grants it when it has no owner, when its owner's liveliness token has gone or its
+    owner has not commanded it for LEASE_TIMEOUT s, or when ``take_over`` says so; from then on it
+    accepts only commands and updates that carry ``token`` (each lease counts its own sequence
+    numbers), and its telemetry names the owner, the lease's epoch and its tag. Only ground
+    stations may put leases and only the vehicle may read them (channels.access), so the token
+    stays between the two."""
 
     owner: Id  # the ground station's id: its liveliness token is alive/offboard/<owner>
     token: Annotated[int, msgspec.Meta(ge=1, le=2**62)]
     take_over: bool = False
     schema: Schema = SCHEMA
+
+
+def lease_tag(token: int) -> int:
+    """A fingerprint of a lease token, shown in telemetry: it tells an owner that the lease is its
+    own (not an earlier process's under the same id) and gives nobody the token."""
+    return int.from_bytes(hashlib.sha256(token.to_bytes(8, "big")).digest()[:4], "big")
 
 
 class StateUpdate(msgspec.Struct, frozen=True, tag="update"):
@@ -216,6 +227,7 @@ class Telemetry(msgspec.Struct, frozen=True, tag="telemetry"):
     cmd_accept_ms: float = float("inf")
     owner: str = ""  # the ground station that owns the vehicle ("" none yet)
     lease_epoch: int = 0  # counts the leases granted since power-on
+    lease_tag: int = 0  # lease_tag(token) of its lease: its owner knows the lease is its own
     foreign: int = 0  # commands and updates refused: not from the owner's lease
 
 

@@ -24,6 +24,7 @@ import zenoh
 
 from channels import fault_board, faults, keys
 from channels import messages as msg
+from channels import session as zs
 from dashboard import state as st
 from dashboard.panels import Panels
 from dashboard.scene import ArenaScene
@@ -54,6 +55,7 @@ class Dashboard:
         self.fleet = st.FleetState()
         self.table = faults.FaultTable()
         self.alive: set[str] = set()  # "role/id" of live liveliness tokens
+        self.receiver = faults.Receiver(self.arena, log=self._error)  # what it believes
         self.selected: str | None = None
         self._actions: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -87,7 +89,7 @@ class Dashboard:
         self._truth = s.declare_subscriber(
             keys.batch(a, "*", "truth"), zenoh.handlers.RingChannel(1024)
         )
-        self._fault = s.declare_subscriber(faults.events_key(a), zenoh.handlers.FifoChannel(1024))
+        self._fault = s.declare_subscriber(faults.events_key(a), zenoh.handlers.RingChannel(1024))
         try:
             self._alive = s.liveliness().declare_subscriber(
                 keys.alive(a, "*", "*"), zenoh.handlers.FifoChannel(1024), history=True
@@ -171,8 +173,13 @@ class Dashboard:
         del self.errors[:-20]
         print(f"arena dashboard: {text}", file=sys.stderr)
 
+    def _vehicle_alive(self, vid: str) -> bool:
+        return f"vehicle/{vid}" in self.alive
+
     def _fetch_active(self) -> None:
-        for f in fault_board.fetch_faults(self.session, self.arena, timeout=0.5):
+        found = zs.alive_keys(self.session, keys.alive(self.arena, "vehicle", "*"), 0.5)
+        vehicles = {keys.parse_alive(k)[1] for k in found}
+        for f in fault_board.fetch_faults(self.session, self.arena, 0.5, vehicles.__contains__):
             self.table.apply(f)
             self.fleet.log.add_event(f, action="active")
 
@@ -209,14 +216,6 @@ class Dashboard:
                     vx=vx, vy=vy, vz=vz,
                 )  # fmt: skip
                 fleet.on_truth(vid, tr, now)
-        while (s := self._fault.try_recv()) is not None:
-            try:
-                ev = faults.decode_event(s.payload.to_bytes())
-            except faults.BadFault:
-                fleet.rejected += 1
-                continue
-            self.table.apply(ev)
-            fleet.log.add_event(ev)
         if self._alive is not None:
             while (s := self._alive.try_recv()) is not None:
                 try:
@@ -231,6 +230,14 @@ class Dashboard:
                     self.alive.discard(tag)
                 if role == "vehicle":  # a vehicle's token gone: it is lost (state.py), not frozen
                     fleet.on_alive(pid, present, now)
+        wall = time.time()
+        while (s := self._fault.try_recv()) is not None:
+            ev = self.receiver.accept(s.key_expr, s.payload.to_bytes(), wall, self._vehicle_alive)
+            if ev is None:
+                fleet.rejected += 1
+                continue
+            self.table.apply(ev)
+            fleet.log.add_event(ev)
         before = dict(self.table.faults)
         if self.table.expire():
             for fid, f in before.items():

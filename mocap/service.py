@@ -191,7 +191,7 @@ def run(
         session.close()
         print(f"arena mocap: error: a mocap service is already alive in arena {arena}", file=log)
         return 2
-    faults = fault_board.FaultBoard(session, arena, serve=True)
+    faults = fault_board.FaultBoard(session, arena, serve=True, name="mocap")
     token = zs.declare_alive(session, keys.alive(arena, "mocap", "mocap"))
 
     def apply_faults() -> bool:

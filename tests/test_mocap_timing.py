@@ -62,10 +62,14 @@ def _batch(seq: int, t: float, x: float) -> bytes:
 
 
 class FakeVehicle:
-    """Publishes the truth of IDS every ``period`` s from a thread, v01 at x = ``marker``."""
+    """Publishes the truth of IDS every ``period`` s from a thread, v01 at x = ``marker``; alive
+    as those vehicles (their liveliness tokens), so faults may target them."""
 
     def __init__(self, session: zenoh.Session, period: float, clock_offset: float = 0.0):
         self.pub = _truth_publisher(session)
+        self.tokens = [
+            session.liveliness().declare_token(keys.alive(ARENA, "vehicle", v)) for v in IDS
+        ]
         self.period = period
         self.clock_offset = clock_offset  # its clock = our monotonic clock + this
         self.marker = 0.0
@@ -93,6 +97,8 @@ class FakeVehicle:
         self.stop.set()
         self.thread.join(5)
         self.pub.undeclare()
+        for tok in self.tokens:
+            tok.undeclare()
 
 
 def _frames(session: zenoh.Session):

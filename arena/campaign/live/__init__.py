@@ -136,14 +136,19 @@ def run(
     recs: list[np.ndarray | None] = [None] * len(trials)
     onset_t = np.full(len(trials), math.nan)
     onset_pos = np.full((len(trials), 3), math.nan)
-    old_term = signal.getsignal(signal.SIGTERM)
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stopped: list[int] = []
 
-    def _on_term(signum, frame):
+    def _on_stop(signum, frame):
+        # also remembered: a KeyboardInterrupt raised inside a ctypes callback (numba compiling
+        # a kernel) is printed and swallowed; the ground loop raises it again (TrialGround.stopped)
+        stopped.append(signum)
         raise KeyboardInterrupt
 
     t0 = time.perf_counter()
     try:
-        signal.signal(signal.SIGTERM, _on_term)
+        for sig in old:
+            signal.signal(sig, _on_stop)
         if connect:
             endpoints = list(connect)
         else:
@@ -168,7 +173,7 @@ def run(
         noise += ["--model", f"mocap_att_noise_deg={att_noise!r}"]
         mocap = arena_argv("mocap", *noise, "--connect", ep, "--arena", arena, *secure)
         procs.start(Child("mocap", mocap, env=env))
-        ground = TrialGround(c, session, arena)
+        ground = TrialGround(c, session, arena, stopped=lambda: bool(stopped))
         todo = list(trials)
         for attempt in range(RETRIES + 1):
             if not todo:
@@ -219,11 +224,14 @@ def run(
                             flush=True,
                         )
             todo = again
+        if stopped:
+            raise KeyboardInterrupt
         if progress is not None:
             progress(1.0)
         ok = True
     finally:
-        signal.signal(signal.SIGTERM, old_term)
+        for sig, h in old.items():
+            signal.signal(sig, h)
         if ground is not None:
             ground.close()
         if session is not None:

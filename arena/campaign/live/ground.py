@@ -62,8 +62,16 @@ class LiveError(RuntimeError):
 class TrialGround:
     """The campaign's side of the live arena: its session, subscriptions and fault board."""
 
-    def __init__(self, c: Campaign, session, arena: str, mocap_timeout: float = MOCAP_TIMEOUT):
+    def __init__(
+        self,
+        c: Campaign,
+        session,
+        arena: str,
+        mocap_timeout: float = MOCAP_TIMEOUT,
+        stopped: Callable[[], bool] = lambda: False,
+    ):
         self.c = c
+        self.stopped = stopped  # SIGINT / SIGTERM arrived: the flight ends with KeyboardInterrupt
         self.session = session
         self.arena = arena
         self.mocap_timeout = mocap_timeout
@@ -194,6 +202,8 @@ class TrialGround:
         kstep = 0
         t_prev = base
         while True:
+            if self.stopped():
+                raise KeyboardInterrupt
             kstep += 1
             deadline = base + kstep * LOOP_PERIOD
             now = time.monotonic()
@@ -335,7 +345,7 @@ class TrialGround:
             lane.t_tel_rx = now
             lane.phase = tel.phase
             lane.steps, lane.late = tel.steps, tel.late_steps
-            g.heard(tel.id, tel.phase, tel.reason, tg, tel.owner, tel.lease_epoch)
+            g.heard(tel.id, tel.phase, tel.reason, tg, tel.owner, tel.lease_epoch, tel.lease_tag)
             lane.tel.append(
                 (tel.t, now, PHASES.index(tel.phase) if tel.phase in PHASES else -1,
                  tel.x, tel.y, tel.z, tel.vx, tel.vy, tel.vz, tel.phi, tel.theta,

@@ -1,0 +1,159 @@
+"""Soak: unintended fail-safe entries of a fleet at rest, with `arena status` calls now and then.
+
+Runs `python -m arena up --vehicles N` (secure, the dashboard included unless --no-dashboard) on
+free loopback ports with a private state directory, waits for every vehicle in offboard flight,
+then for ``--minutes`` watches the telemetry of every vehicle as an observer and runs `arena
+status` every ``--status-every`` s. No fault is injected, so every entry into the fail-safe is
+unintended; entries of two or more vehicles within 0.2 s of each other count as one fleet-wide
+event. Also printed: each `arena status`'s wall time, the longest command age any vehicle showed
+in telemetry and its late 800 Hz steps. Not a test: docs/performance.md keeps the figures.
+
+    .venv/bin/python bench/bench_soak.py [--vehicles 8] [--minutes 10] [--status-every 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import zenoh  # noqa: E402
+
+from channels import credentials, keys  # noqa: E402
+from channels import messages as msg  # noqa: E402
+from channels import session as zs  # noqa: E402
+
+FAILSAFE = ("emergency_hover", "emergency_landing", "motors_off")
+FLEET_WINDOW = 0.2  # s: entries this close together are one event
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicles", type=int, default=8)
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--status-every", type=float, default=30.0)
+    ap.add_argument("--no-dashboard", action="store_true")
+    a = ap.parse_args(argv)
+    state = Path(tempfile.mkdtemp(prefix="bench-soak-"))
+    env = {**os.environ, credentials.STATE_ENV: str(state), "PYTHONUNBUFFERED": "1"}
+    port, dport = free_port(), free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    argv_up = [sys.executable, "-m", "arena", "up", "--vehicles", str(a.vehicles)]
+    argv_up += ["--router-port", str(port), "--dashboard-port", str(dport), "--mission", "hover"]
+    argv_up += ["--no-dashboard"] if a.no_dashboard else []
+    up = subprocess.Popen(
+        argv_up, cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
+    )
+    lines: list[str] = []
+    flying = threading.Event()
+
+    def read() -> None:
+        for line in up.stderr:
+            lines.append(line)
+            if re.search(r"all \d+ vehicles in offboard flight", line):
+                flying.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    session = None
+    entries: list[tuple[float, str, str]] = []  # (wall time, id, reason)
+    status_s: list[float] = []
+    cmd_gap: dict[str, float] = {}
+    late: dict[str, tuple[int, int]] = {}  # id -> (late steps at start, latest)
+    try:
+        t0 = time.monotonic()
+        while not flying.is_set():
+            if up.poll() is not None or time.monotonic() - t0 > 300:
+                raise RuntimeError("arena up did not fly:\n" + "".join(lines[-20:]))
+            time.sleep(0.1)
+        store = credentials.ensure(state)
+        session = zs.open_session(connect=[ep], credential=store.for_role("observer", "fma"))
+        sub = session.declare_subscriber(
+            keys.telemetry("fma", "*"), zenoh.handlers.RingChannel(100_000)
+        )
+        seen: set[tuple[str, float]] = set()
+        t_start = time.monotonic()
+        t_end = t_start + 60.0 * a.minutes
+        t_status = t_start + a.status_every
+        first = True
+        while time.monotonic() < t_end:
+            if up.poll() is not None:
+                raise RuntimeError("arena up exited:\n" + "".join(lines[-20:]))
+            while (s := sub.try_recv()) is not None:
+                try:
+                    tel = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+                except msg.RejectedMessage:
+                    continue
+                for tr in tel.transitions:
+                    if (tel.id, tr.t) in seen:
+                        continue
+                    seen.add((tel.id, tr.t))
+                    if not first and tr.dst in FAILSAFE and tr.src == "offboard":
+                        entries.append((time.time(), tel.id, tr.reason))
+                        print(f"  entry: {tel.id} {tr.reason} at {time.strftime('%T')}")
+                if tel.phase == "offboard":
+                    cmd_gap[tel.id] = max(cmd_gap.get(tel.id, 0.0), tel.cmd_age)
+                l0 = late.get(tel.id, (tel.late_steps, 0))[0]
+                late[tel.id] = (l0, tel.late_steps)
+            first = first and time.monotonic() - t_start < 1.0  # the history at join is old
+            if time.monotonic() >= t_status:
+                t_status += a.status_every
+                ts = time.monotonic()
+                subprocess.run(
+                    [sys.executable, "-m", "arena", "status", "--connect", ep],
+                    cwd=ROOT, env=env, stdout=subprocess.DEVNULL, check=True,
+                )  # fmt: skip
+                status_s.append(time.monotonic() - ts)
+            time.sleep(0.01)
+    finally:
+        if session is not None:
+            session.close()
+        if up.poll() is None:
+            up.send_signal(signal.SIGINT)
+            try:
+                up.wait(30)
+            except subprocess.TimeoutExpired:
+                up.kill()
+    events: list[list[tuple[float, str, str]]] = []
+    for e in sorted(entries):
+        if events and e[0] - events[-1][-1][0] <= FLEET_WINDOW:
+            events[-1].append(e)
+        else:
+            events.append([e])
+    fleet = [ev for ev in events if len({v for _, v, _ in ev}) >= 2]
+    print(
+        f"soak: {a.vehicles} vehicles, {a.minutes:g} min at rest, `arena status` x{len(status_s)}"
+    )
+    print(f"  unintended fail-safe entries: {len(entries)} ({len(events)} events)")
+    print(f"  fleet-wide events (>= 2 vehicles within {FLEET_WINDOW:g} s): {len(fleet)}")
+    for ev in events:
+        print(f"    {time.strftime('%T', time.localtime(ev[0][0]))}: {[(v, r) for _, v, r in ev]}")
+    if status_s:
+        print(f"  arena status: median {sorted(status_s)[len(status_s) // 2]:.2f} s, "
+              f"max {max(status_s):.2f} s")  # fmt: skip
+    if cmd_gap:
+        worst = max(cmd_gap, key=cmd_gap.get)
+        print(f"  longest command age in telemetry: {1e3 * cmd_gap[worst]:.0f} ms ({worst})")
+    if late:
+        print(f"  late 800 Hz steps during the soak: {sum(b - a for a, b in late.values())}")
+    return 0 if not fleet else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
