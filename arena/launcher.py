@@ -164,9 +164,19 @@ class FlightWatch:
         from channels import keys
         from channels import session as zs
 
+        self.arena = arena
         self.session = zs.open_session(connect=[endpoint], timeout_ms=5000, credential=credential)
         self.sub = zs.latest_subscriber(self.session, keys.telemetry(arena, "*"), 4096)
         self.phase: dict[str, str] = {}
+
+    def others(self) -> list[str]:
+        """The liveliness tokens alive in the arena now ("role/id"): before any child of ours
+        starts, any is another arena's (a second `arena up` that lost the race for the port)."""
+        from channels import keys
+        from channels import session as zs
+
+        found = zs.alive_keys(self.session, keys.alive(self.arena, "*", "*"), 1.0)
+        return sorted("/".join(keys.parse_alive(k)) for k in found)
 
     def poll(self) -> int:
         from channels import messages as msg
@@ -248,6 +258,17 @@ def up(
         if not wait_port("127.0.0.1", router_port, 15.0) or router.exited() is not None:
             print(f"arena up: router did not open port {router_port}", file=log, flush=True)
             return 1
+        watch = FlightWatch(f"tcp/127.0.0.1:{router_port}", arena, watcher)
+        others = watch.others()
+        if others or router.exited() is not None:
+            print(
+                f"arena up: error: arena {arena} on port {router_port} already has live "
+                f"processes ({', '.join(others[:4]) or 'its router is not ours'}): another "
+                "arena up? choose another --router-port",
+                file=log,
+                flush=True,
+            )
+            return 2
         for c in kids[1:]:
             if stop.flag:
                 break
@@ -260,14 +281,12 @@ def up(
         )
         if dashboard:
             print(f"arena up: dashboard on http://127.0.0.1:{dashboard_port}", file=log, flush=True)
-        if vehicles:
-            watch = FlightWatch(f"tcp/127.0.0.1:{router_port}", arena, watcher)
         flying = 0
         due: dict[str, float] = {}  # children to start again, and when
         t_end = time.monotonic() + duration if duration > 0 else math.inf
         while not stop.flag and time.monotonic() < t_end:
             time.sleep(0.2)
-            if watch is not None and flying < vehicles:
+            if flying < vehicles:
                 n = watch.poll()
                 if n > flying and n == vehicles:
                     print(

@@ -8,6 +8,7 @@ rules themselves without processes (fast).
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import subprocess
@@ -202,7 +203,7 @@ def test_a_second_ground_station_is_refused_unless_it_takes_over(arena):
 
 
 @pytest.mark.live
-def test_a_live_identity_cannot_be_started_twice(arena):
+def test_a_live_identity_cannot_be_started_twice(arena, monkeypatch):
     ids = _fly(arena, 2, per_process=2)  # one process hosts v01 and v02
     t0 = {v: arena.clock(v) for v in ids}
     _one_line_exit_2(_run(arena, "vehicle", "--id", "v01", "--duration", "5"), "v01")
@@ -217,6 +218,15 @@ def test_a_live_identity_cannot_be_started_twice(arena):
         timeout=60,
     )
     _one_line_exit_2(up, str(arena.port), "taken")
+    # a second `arena up` that lost the race for the port (it looked free): its own router could
+    # not bind, so it reached ours; it sees our live tokens and stops before starting anything
+    from arena import launcher
+
+    monkeypatch.setattr(launcher, "port_taken", lambda host, port: False)
+    said = io.StringIO()
+    rc = launcher.up(1, arena.port, dashboard=False, log=said, state_dir=str(arena.state))
+    assert rc == 2 and "already has live processes" in said.getvalue(), said.getvalue()
+    assert "vehicle/v01" in said.getvalue() and "processes on tcp/" not in said.getvalue()
     # a clone of v02's truth from v02's own credential: mocap refuses it, v02 flies on
     clone = arena.session_as("vehicle", ["v02"])
     pub = clone.declare_publisher(keys.batch(arena.arena, "v02", "truth"))
