@@ -22,7 +22,7 @@ from collections.abc import Callable
 
 from arena.processes import ARENA, Child, Children, arena_argv, port_taken, wait_port
 from channels import credentials
-from channels.runtime import SignalStop
+from channels.runtime import SignalStop, realtime_allowed, rt_priority
 
 __all__ = ["ARENA", "Child", "plan", "up", "wait_port", "compile_kernels"]
 
@@ -248,6 +248,14 @@ def up(
             k.env = env
         watcher = store.for_role("observer", arena)
         print(f"arena up: credentials in {store.path}", file=log, flush=True)
+    if rt_priority() > 0 and not realtime_allowed():
+        print(
+            "arena up: warning: no permission for real-time scheduling (run as root, or give "
+            "CAP_SYS_NICE or an rtprio limit): any new process, an `arena status` included, may "
+            "then delay the fleet's loops past their timeouts",
+            file=log,
+            flush=True,
+        )
     stop = SignalStop()
     status = 0
     children = Children()

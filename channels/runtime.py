@@ -58,6 +58,28 @@ def realtime(priority: int) -> str:
     return f"SCHED_FIFO {priority}"
 
 
+def realtime_allowed() -> bool:
+    """May this process's threads take SCHED_FIFO (root, CAP_SYS_NICE or an rtprio limit)? Tried
+    on a throwaway thread, so the caller's own scheduling is left alone."""
+    import threading
+
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    ok: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            ok.append(True)
+        except OSError:
+            ok.append(False)
+
+    t = threading.Thread(target=probe, daemon=True)
+    t.start()
+    t.join()
+    return bool(ok and ok[0])
+
+
 class SignalStop:
     """``flag`` (and ``signum``) set by SIGINT / SIGTERM while installed; ``restore`` puts the
     previous handlers back."""

@@ -20,6 +20,7 @@ services:
     environment:
       ARENA_STATE_DIR: /state
     <<: *state
+    cap_add: ["SYS_NICE"]  # SCHED_FIFO for its loops and Zenoh threads
     restart: unless-stopped
 
   vehicle:
@@ -33,4 +34,5 @@ services:
       ARENA_STATE_DIR: /state
     <<: *state
     depends_on: ["router"]
+    cap_add: ["SYS_NICE"]  # SCHED_FIFO for its loops and Zenoh threads
     restart: unless-stopped

@@ -34,6 +34,7 @@ services:
     command: ["arena", "router", "--listen", "tcp/0.0.0.0:7447"]
     <<: *state
     depends_on: *after-credentials
+    cap_add: ["SYS_NICE"]  # SCHED_FIFO for its loops and Zenoh threads
     restart: unless-stopped
 
   mocap:
@@ -44,6 +45,7 @@ services:
     command: ["arena", "mocap", "--connect", "tcp/router:7447"]
     <<: *state
     depends_on: ["router"]
+    cap_add: ["SYS_NICE"]  # SCHED_FIFO for its loops and Zenoh threads
     restart: unless-stopped
 
   offboard:
@@ -51,6 +53,7 @@ services:
     command: ["arena", "offboard", "--mission", "circle", "--speed", "1.0", "--connect", "tcp/router:7447"]
     <<: *state
     depends_on: ["router"]
+    cap_add: ["SYS_NICE"]  # SCHED_FIFO for its loops and Zenoh threads
     restart: unless-stopped
 
   dashboard:
@@ -66,6 +69,7 @@ services:
     command: ["arena", "vehicle", "--id", "auto", "--connect", "tcp/router:7447"]
     <<: *state
     depends_on: ["router"]
+    cap_add: ["SYS_NICE"]  # SCHED_FIFO for its loops and Zenoh threads
     restart: unless-stopped
 
 volumes:

@@ -91,3 +91,32 @@ def test_arena_up_refuses_a_router_port_already_taken():
     assert r.returncode == 2, r.stderr
     err = r.stderr.strip()
     assert err.count("\n") == 0 and f"port {port} is taken" in err, err
+
+
+def test_status_shows_each_vehicles_owner_and_lease_epoch():
+    from msgspec.structs import replace
+
+    rows = [
+        {
+            "id": "v01",
+            "telemetry": replace(_tel("offboard", "none"), owner="ground", lease_epoch=2),
+        },
+        {"id": "v02", "telemetry": _tel("idle", "calibrating")},
+    ]
+    lines = commands.format_status(rows).splitlines()
+    assert lines[0].split()[3] == "owner"
+    assert [line.split()[3] for line in lines[1:]] == ["ground#2", "-"]
+
+
+@pytest.mark.live
+def test_arena_up_warns_when_it_may_not_schedule_in_real_time(tmp_path):
+    """Without CAP_SYS_NICE (dropped here with setpriv) the fleet runs, and says what it risks."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    argv = ["setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice", *launcher.ARENA]
+    argv += ["up", "--vehicles", "0", "--no-dashboard", "--router-port", str(port)]
+    argv += ["--duration", "1", "--state-dir", str(tmp_path / "state")]
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "no permission for real-time scheduling" in r.stderr, r.stderr

@@ -95,6 +95,8 @@ def test_compose_services_and_commands_are_real_arena_subcommands():
     doc = load_compose()
     services = doc["services"]
     assert {"router", "mocap", "offboard", "dashboard", "vehicle"} <= set(services)
+    for name in ("router", "mocap", "offboard", "vehicle"):  # real time, or the fleet stumbles
+        assert "SYS_NICE" in services[name].get("cap_add", []), name
     for name, svc in services.items():
         args = arena_args(name, svc["command"])
         if args is not None and name not in ("router", "credentials"):
