@@ -37,8 +37,9 @@ def id_number(vid: str) -> int:
 def auto_id(hostname: str | None = None, resolve: bool = True, offset: int | None = None) -> str:
     """An id for ``--id auto``, distinct per container without hand editing.
 
-    Docker Compose names replicas ``<project>-<service>-<n>``, and its embedded DNS server answers
-    the reverse (PTR) lookup of a container's own address with that name, so replica n becomes
+    Docker Compose names replicas ``<project>-<service>-<n>`` (Compose v1: underscores), and its
+    embedded DNS server answers the reverse (PTR) lookup of a container's own address with that
+    name, so replica n becomes
     ``v<n>`` (two digits): ``docker compose up --scale vehicle=12`` gives v01..v12. The lookup asks
     the resolver of /etc/resolv.conf directly (``gethostbyaddr`` would read /etc/hosts, which
     only knows the container id). Failing that, a hostname ending in digits gives ``v<digits>``,
@@ -56,7 +57,7 @@ def auto_id(hostname: str | None = None, resolve: bool = True, offset: int | Non
         offset = int(raw)
     if resolve:
         name = replica_name(host)
-        m = re.fullmatch(r".*-(\d+)", name.split(".")[0]) if name else None
+        m = re.fullmatch(r".*[-_](\d+)", name.split(".")[0]) if name else None
         if m:
             return f"v{int(m.group(1)) + offset:02d}"
     m = re.fullmatch(r"[A-Za-z_\-]*?-?(\d+)", host)

@@ -1,6 +1,6 @@
 # A second host that runs vehicles only, joining the fleet of a ground station running
 # docker/compose.yaml with docker/compose.ground.yaml (which publishes the ground router's 7447):
-#   GROUND_HOST=10.0.0.5 docker compose -f docker/compose.vehicles.yaml up --build --scale vehicle=12
+#   GROUND_HOST=10.0.0.5 docker compose -p zenoh-arena-air -f docker/compose.vehicles.yaml up --scale vehicle=12
 # This host's vehicles use this host's router, which links to the ground station's router (retrying
 # until it answers, so either side may start first). Replica n takes the id v<n + ARENA_ID_OFFSET>
 # (`--id auto`); the offset defaults to 16, so v17..v28 here never repeat the ground's v01..v16 and
@@ -8,7 +8,6 @@
 # GROUND_HOST=... docker compose ... (ids v33.., sharing pads with v01..).
 # Secure: this host uses a copy of the ground station's state directory (its users: the router
 # links to the ground's as the user `router`), bind-mounted from ARENA_STATE_DIR.
-name: zenoh-arena-air
 
 x-state: &state
   volumes: ["${ARENA_STATE_DIR:?copy the ground station's state directory here and name it}:/state:ro"]

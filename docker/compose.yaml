@@ -11,7 +11,6 @@
 # Secure: the one-shot `credentials` service creates the arena's users in the volume `state`
 # (mounted at /state in every service, ARENA_STATE_DIR), and every role finds its own there; the
 # router admits only them. `docker compose exec offboard arena inject ...` finds them too.
-name: zenoh-arena
 
 x-state: &state
   environment:

@@ -216,7 +216,6 @@ def test_ground_override_publishes_the_router_port():
 
 def test_vehicles_host_links_its_router_to_the_ground_host():
     doc = load_compose(VEHICLES)
-    assert doc["name"] != load_compose()["name"]  # its own project, even on the ground's machine
     services = doc["services"]
     assert set(services) == {"router", "vehicle"}
     assert {svc.get("image") for svc in services.values()} == {"zenoh-arena:latest"}
@@ -257,11 +256,11 @@ def test_two_hosts_of_twelve_get_distinct_ids_and_pads(monkeypatch):
     assert len({pads.spawn_position(v) for v in ground + air}) == 24
 
 
-def test_dockerfile_one_image_for_every_role():
+def test_dockerfile_builds_on_any_base_python_slim_by_default():
     text = DOCKERFILE.read_text()
-    assert re.search(r"^FROM python:3\.11-slim\b", text, re.M)
-    assert re.search(r"^RUN pip install \.", text, re.M)
-    assert "COPY . /src" in text
+    assert re.search(r"^ARG BASE=python:3\.11-slim$", text, re.M)
+    assert re.findall(r"^FROM (\S+)", text, re.M) == ["${BASE}", "${BASE}"]
+    assert "arena compile" in text  # the kernels are baked into the image
 
 
 @pytest.mark.parametrize(
