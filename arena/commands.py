@@ -13,11 +13,13 @@ import sys
 import time
 
 from channels.args import (
+    CONNECT_ENV,
     DEFAULT_ENDPOINT,
     UsageError,
     add_access_options,
     arena_name,
     credential,
+    default_connect,
     endpoints,
     vehicle_id,
 )
@@ -80,9 +82,9 @@ def _common(p, connect: bool = True) -> None:
     if connect:
         p.add_argument(
             "--connect",
-            default=DEFAULT_ENDPOINT,
+            default=default_connect(),
             metavar="ENDPOINT",
-            help=f"router endpoint (default {DEFAULT_ENDPOINT})",
+            help=f"router endpoint (default ${CONNECT_ENV}, else {DEFAULT_ENDPOINT})",
         )
     p.add_argument("--arena", default="fma", help="arena name, the key prefix (default fma)")
     add_access_options(p)

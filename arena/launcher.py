@@ -50,7 +50,7 @@ def compile_kernels(log=sys.stderr) -> float:
     """Compile (or load from the cache) every kernel of the live processes, with a line per part;
     the seconds it took. The cache (vehicle/jit.py) is keyed by the model sources, so this costs
     time once per change of the model and the children then only load the kernels."""
-    from vehicle.jit import cache_dir
+    import vehicle.jit  # noqa: F401 (sets NUMBA_CACHE_DIR unless the environment did)
 
     t0 = time.monotonic()
     parts: list[tuple[str, Callable[[], None]]] = [
@@ -58,7 +58,7 @@ def compile_kernels(log=sys.stderr) -> float:
         ("ground station", _warm_ground),
         ("motion capture", _warm_mocap),
     ]
-    print(f"arena: model kernels in {cache_dir()}", file=log, flush=True)
+    print(f"arena: model kernels in {os.environ['NUMBA_CACHE_DIR']}", file=log, flush=True)
     for name, warm in parts:
         t = time.monotonic()
         warm()

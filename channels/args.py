@@ -6,11 +6,21 @@ wrong and exits with status 2.
 
 from __future__ import annotations
 
+import os
 import re
 
 DEFAULT_ROUTER_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_ROUTER_PORT}"
 """The router every tool connects to unless told otherwise: loopback, Zenoh's port."""
+CONNECT_ENV = "ARENA_CONNECT"
+
+
+def default_connect() -> str:
+    """``--connect``'s default: ``$ARENA_CONNECT`` (a container sets it to its arena's router, so
+    `docker compose exec offboard arena status` needs no option), else :data:`DEFAULT_ENDPOINT`."""
+    return os.environ.get(CONNECT_ENV, "").strip() or DEFAULT_ENDPOINT
+
+
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls|ws|unixsock-stream)/\S+$")
 _ID = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 

@@ -46,16 +46,27 @@ def realtime(priority: int) -> str:
     processes on two cores is what keeps steps on time. Threads started afterwards inherit it, so
     a process calls it at half priority before opening its Zenoh session (its I/O threads then
     deliver a message without waiting behind ordinary work) and at full priority for its loop.
-    The loops sleep most of each period, and the kernel's RT throttling caps any runaway. Without
-    CAP_SYS_NICE (an unprivileged container) it leaves ordinary scheduling.
+    The loops sleep most of each period, and the kernel's RT throttling caps any runaway.
+
+    Where SCHED_FIFO is refused (no CAP_SYS_NICE; or a container whose cgroup has no real-time
+    budget, as Docker gives by default on cgroup v1 hosts) but a lower nice value is allowed, the
+    thread gets nice ``-(priority + 5)`` instead: ordinary scheduling, with a weight that lets a
+    starting process (an `arena status`) take only a sliver of its core.
     """
     if priority <= 0 or not hasattr(os, "sched_setscheduler"):
         return "normal scheduling"
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError:
+        pass
+    else:
+        return f"SCHED_FIFO {priority}"
+    nice = -min(20, priority + 5)
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)  # Linux: this thread, inherited by new ones
+    except OSError:
         return "normal scheduling (no permission for SCHED_FIFO)"
-    return f"SCHED_FIFO {priority}"
+    return f"nice {nice} (no permission for SCHED_FIFO)"
 
 
 def realtime_allowed() -> bool:

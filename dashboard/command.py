@@ -10,7 +10,7 @@ import signal
 import sys
 import threading
 
-from channels.args import UsageError, add_access_options, arena_name, credential
+from channels.args import UsageError, add_access_options, arena_name, credential, default_connect
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 
@@ -25,8 +25,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--connect",
         metavar="ENDPOINT",
-        default=None,
-        help="Zenoh router endpoint of the arena (default tcp/127.0.0.1:7447)",
+        default=default_connect(),
+        help="Zenoh router endpoint of the arena (default $ARENA_CONNECT, else tcp/127.0.0.1:7447)",
     )
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080; 0 = any)")

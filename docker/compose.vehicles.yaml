@@ -31,6 +31,7 @@ services:
     environment:
       ARENA_ID_OFFSET: "${ARENA_ID_OFFSET:-16}"
       ARENA_STATE_DIR: /state
+      ARENA_CONNECT: tcp/router:7447
     <<: *state
     depends_on: ["router"]
     cap_add: ["SYS_NICE"]  # SCHED_FIFO for its loops and Zenoh threads

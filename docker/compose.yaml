@@ -15,6 +15,7 @@
 x-state: &state
   environment:
     ARENA_STATE_DIR: /state
+    ARENA_CONNECT: tcp/router:7447  # `docker compose exec offboard arena status` needs no option
   volumes: ["state:/state"]
 
 x-after-credentials: &after-credentials
@@ -60,7 +61,7 @@ services:
     command: ["arena", "dashboard", "--host", "0.0.0.0", "--port", "8080", "--connect", "tcp/router:7447"]
     <<: *state
     depends_on: ["router"]
-    ports: ["127.0.0.1:8080:8080"]
+    ports: ["127.0.0.1:${ARENA_DASHBOARD_PORT:-8080}:8080"]
     restart: unless-stopped
 
   vehicle:

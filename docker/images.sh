@@ -52,6 +52,7 @@ wheels() {
   t0=$(date +%s)
   rm -rf .wheels
   "$PY" -m pip wheel -q --wheel-dir .wheels . >/dev/null
+  rm -rf build
   say "wheels in .wheels/ ($(ls .wheels | wc -l) files) in $(( $(date +%s) - t0 )) s"
 }
 

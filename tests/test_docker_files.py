@@ -118,7 +118,8 @@ def test_compose_services_and_commands_are_real_arena_subcommands():
     assert services["mocap"]["build"]["dockerfile"] == "docker/Dockerfile"
     # only the dashboard is published, on loopback; a second host needs compose.ground.yaml
     published = {n: svc["ports"] for n, svc in services.items() if "ports" in svc}
-    assert published == {"dashboard": ["127.0.0.1:8080:8080"]}
+    assert list(published) == ["dashboard"]
+    assert [interpolate(p, {}) for p in published["dashboard"]] == ["127.0.0.1:8080:8080"]
     assert "ARENA_ID_OFFSET" not in services["vehicle"]["environment"]  # replicas: v01, v02, ...
 
 

@@ -1,0 +1,246 @@
+"""Compose projects of the arena on the real Docker engine, for tests/test_docker*.py.
+
+A :class:`Project` is one `docker compose -p <name>` project of this repository's files, with the
+test's own override publishing the router's 7447 on a free loopback port, so the test watches the
+fleet as an observer (its credential read from the project's state volume) through a port that
+outlives router restarts. :meth:`Project.down` removes its containers, networks and volumes, also
+after a failure. :data:`REASON` is why these tests cannot run here (None: they can).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import subprocess
+import tarfile
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from channels import credentials, keys
+from channels import messages as msg
+from channels import session as zs
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCKER = ROOT / "docker"
+IMAGE = "zenoh-arena:latest"
+
+
+def compose_tool() -> list[str] | None:
+    """`docker compose` (v2) if the engine's client has it, else `docker-compose` (v1)."""
+    if shutil.which("docker"):
+        r = subprocess.run(["docker", "compose", "version"], capture_output=True, timeout=30)
+        if r.returncode == 0:
+            return ["docker", "compose"]
+    return ["docker-compose"] if shutil.which("docker-compose") else None
+
+
+def _reason() -> str | None:
+    if shutil.which("docker") is None:
+        return "no docker client on this machine"
+    r = subprocess.run(["docker", "info", "-f", "{{.ServerVersion}}"], capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    if r.returncode != 0:
+        return "no Docker engine answers: " + (r.stderr.strip().splitlines() or ["?"])[-1][:120]
+    if compose_tool() is None:
+        return "no Compose tool (docker compose or docker-compose)"
+    return None
+
+
+REASON = _reason()
+MARKS = [
+    pytest.mark.docker,
+    pytest.mark.live,
+    pytest.mark.skipif(REASON is not None, reason=REASON or ""),
+]
+"""The marks of every test module that runs the compose files."""
+STUMBLES = """Where a container may not schedule in real time (a cgroup-v1 host with real-time group
+scheduling gives Docker's containers no real-time budget: this test machine), Docker's own work
+(an exec, a kill) can hold a vehicle's loop or the ground station past the 50 ms timeouts: a
+vehicle enters the emergency hover for a few ms and is back under offboard control at once. The
+tests allow those stumbles, and no more: no vehicle may land."""
+
+
+_built: list[float] = []
+
+
+def build_images() -> float:
+    """docker/images.sh, once per test session (the base is reused while its recipe holds); its
+    wall time, s."""
+    if _built:
+        return _built[0]
+    t0 = time.monotonic()
+    r = subprocess.run([str(DOCKER / "images.sh")], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    print(r.stderr.strip())
+    _built.append(time.monotonic() - t0)
+    return _built[0]
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Project:
+    """One compose project: ``files`` (names in docker/), plus the test's router-port override."""
+
+    def __init__(self, name: str, tmp: Path, files=("compose.yaml",), env=None, publish=True):
+        self.name = name
+        self.tmp = Path(tmp)
+        self.port = free_port()
+        self.env = {**os.environ, "ARENA_DASHBOARD_PORT": str(free_port()), **(env or {})}
+        self.files = [str(DOCKER / f) for f in files]
+        if publish:
+            over = self.tmp / f"{name}-router-port.yaml"
+            over.write_text(f'services:\n  router:\n    ports: ["127.0.0.1:{self.port}:7447"]\n')
+            self.files.append(str(over))
+        self.session: zenoh.Session | None = None
+        self.tel: dict[str, msg.Telemetry] = {}
+        self.alive: set[str] = set()
+        self.gone: dict[str, float] = {}  # vehicle id -> monotonic time its token went
+        self._lock = threading.Lock()
+        self._handles: list = []
+
+    # ------------------------------------------------------------------ compose
+    def compose(self, *args: str, check: bool = True, timeout: float = 300) -> str:
+        argv = [*compose_tool(), "-p", self.name]
+        for f in self.files:
+            argv += ["-f", f]
+        r = subprocess.run([*argv, *args], cwd=ROOT, env=self.env, capture_output=True,
+                           text=True, timeout=timeout)  # fmt: skip
+        if check:
+            assert r.returncode == 0, f"compose {' '.join(args)}:\n{r.stdout}\n{r.stderr}"
+        return r.stdout + r.stderr
+
+    def container(self, service: str, n: int = 1) -> str:
+        """The id of replica ``n`` of ``service`` (any Compose version's naming)."""
+        out = subprocess.run(
+            ["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={self.name}",
+             "--filter", f"label=com.docker.compose.service={service}",
+             "--filter", f"label=com.docker.compose.container-number={n}"],
+            capture_output=True, text=True, check=True,
+        ).stdout.split()  # fmt: skip
+        assert len(out) == 1, (service, n, out)
+        return out[0]
+
+    def inspect(self, cid: str, fmt: str) -> str:
+        return subprocess.run(["docker", "inspect", "-f", fmt, cid], capture_output=True,
+                              text=True, check=True).stdout.strip()  # fmt: skip
+
+    def crash(self, service: str, n: int = 1) -> None:
+        """SIGKILL the container's main process from the host, as a crash would: Docker's restart
+        policy then starts it again (`docker kill` is an operator's stop, and is not restarted)."""
+        os.kill(int(self.inspect(self.container(service, n), "{{.State.Pid}}")), 9)
+
+    def state_dir(self) -> Path:
+        """A copy of the project's state volume (its credentials), read through a container."""
+        out = self.tmp / f"{self.name}-state"
+        if not out.exists():
+            vol = f"{self.name}_state"
+            tar_out = ["tar", "-C", "/state", "-c", "."]
+            r = subprocess.run(["docker", "run", "--rm", "-v", f"{vol}:/state:ro", IMAGE, *tar_out],
+                               capture_output=True, check=True)  # fmt: skip
+            out.mkdir()
+            with tarfile.open(fileobj=io.BytesIO(r.stdout)) as tar:
+                tar.extractall(out, filter="data")
+            os.chmod(out, 0o700)
+        return out
+
+    def exec(self, service: str, *argv: str) -> subprocess.CompletedProcess:
+        args = [*compose_tool(), "-p", self.name]
+        for f in self.files:
+            args += ["-f", f]
+        return subprocess.run([*args, "exec", "-T", service, *argv], cwd=ROOT, env=self.env,
+                              capture_output=True, text=True, timeout=120)  # fmt: skip
+
+    def down(self) -> None:
+        """Keep the project's logs (tmp/<name>.log), then remove everything it made."""
+        (self.tmp / f"{self.name}.log").write_text(self.compose("logs", "--no-color", check=False))
+        if self.session is not None:
+            try:
+                self.session.close()
+            except Exception:
+                pass
+            self.session = None
+        self.compose("down", "-v", "--remove-orphans", "-t", "5", check=False)
+
+    # ------------------------------------------------------------------ watching
+    def observe(self, arena: str = "fma") -> None:
+        """An observer's session through the published router port: telemetry and tokens."""
+        cred = credentials.load(self.state_dir()).for_role("observer", arena)
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                self.session = zs.open_session(
+                    connect=[f"tcp/127.0.0.1:{self.port}"], timeout_ms=3000, credential=cred
+                )
+                break
+            except Exception:
+                assert time.monotonic() < deadline, "the router never admitted the observer"
+                time.sleep(0.5)
+
+        def on_tel(s: zenoh.Sample) -> None:
+            try:
+                t = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+            except msg.RejectedMessage:
+                return
+            with self._lock:
+                self.tel[t.id] = t
+
+        def on_alive(s: zenoh.Sample) -> None:
+            try:
+                role, vid = keys.parse_alive(s.key_expr, arena)
+            except ValueError:
+                return
+            if role != "vehicle":
+                return
+            with self._lock:
+                if zs.is_put(s):
+                    self.alive.add(vid)
+                else:
+                    self.alive.discard(vid)
+                    self.gone[vid] = time.monotonic()
+
+        self._handles = [
+            self.session.declare_subscriber(keys.telemetry(arena, "*"), on_tel),
+            self.session.liveliness().declare_subscriber(
+                keys.alive(arena, "vehicle", "*"), on_alive, history=True
+            ),
+        ]
+
+    def flying(self, ids, z: float = 0.7) -> bool:
+        with self._lock:
+            return all(
+                v in self.tel and self.tel[v].phase == "offboard" and self.tel[v].z > z for v in ids
+            )
+
+    def entered(self, vid: str, phase: str, since: float) -> list[msg.Transition]:
+        """vid's transitions into ``phase`` after its own time ``since``."""
+        with self._lock:
+            t = self.tel.get(vid)
+            return [] if t is None else [x for x in t.transitions if x.dst == phase and x.t > since]
+
+    def clock(self, vid: str) -> float:
+        with self._lock:
+            return self.tel[vid].t
+
+    def wait(self, pred, timeout: float, what: str, details=None) -> float:
+        t0 = time.monotonic()
+        while not pred():
+            if time.monotonic() - t0 > timeout:
+                with self._lock:
+                    seen = {v: (t.phase, t.reason, round(t.z, 2)) for v, t in self.tel.items()}
+                more = "" if details is None else f"\n{details()}"
+                raise AssertionError(
+                    f"timed out after {timeout} s waiting for {what}: {seen}{more}"
+                )
+            time.sleep(0.02)
+        return time.monotonic() - t0
