@@ -147,6 +147,7 @@ def run(
         file=log,
         flush=True,
     )
+    losses: dict[str, int] = {}  # times each vehicle was found out of control, as last told
     try:
         while not stop.flag:
             now = pacer.tick()
@@ -184,6 +185,16 @@ def run(
                         flush=True,
                     )
                 owners = now_owned
+                for tr in g.by_index:  # the stage machine judged one out of control: say so
+                    lost = int(g.gs["losses"][tr.index])
+                    if lost > losses.get(tr.vid, 0):
+                        print(
+                            f"arena offboard {gid}: {tr.vid} out of control (outside the arena "
+                            "volume or too fast): left to its fail-safe, down until powered on",
+                            file=log,
+                            flush=True,
+                        )
+                    losses[tr.vid] = lost
             while (s := tels.try_recv()) is not None:
                 try:
                     tel = msg.decode(s.payload.to_bytes(), msg.Telemetry)

@@ -376,6 +376,8 @@ def test_a_vehicle_circling_into_the_net_is_caught_falls_and_stays_down(arena):
     late = [x for x in arena.tel_history["v01"] if x.t >= caught.t and x.phase == "offboard"]
     assert late == [], late[:3]
     assert arena.all_flying([ids[1]])
+    said = arena.log("offboard")  # the operator is told, once
+    assert said.count("v01 out of control") == 1 and "v02 out of control" not in said, said
 
 
 @pytest.mark.live
