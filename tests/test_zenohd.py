@@ -1,14 +1,16 @@
-"""The live fleet through the stock Zenoh router, zenohd, of the same version as eclipse-zenoh:
-the configuration `arena credentials --zenohd` writes (users, access control) is all it gets.
+"""The arena with Zenoh software that is not ours: the live fleet through the stock Zenoh router
+(zenohd, of the same version as eclipse-zenoh, given only the configuration `arena credentials
+--zenohd` writes), and a Rust client reading the vehicles' telemetry from the documented keys.
 
-The binary comes from docker/zenohd.sh (cargo install, cached outside the repository); where it
-has not been built, the test is skipped with that reason.
+The binaries come from docker/zenohd.sh and docker/rust-listener.sh (cargo, cached outside the
+repository); a test whose binary has not been built is skipped with that reason.
 """
 
 from __future__ import annotations
 
 import importlib.metadata
 import os
+import re
 import subprocess
 from pathlib import Path
 
@@ -22,15 +24,15 @@ VERSION = importlib.metadata.version("eclipse-zenoh")
 CACHE = Path(os.environ.get("ARENA_CACHE", "/var/cache/zenoh-arena"))
 ZENOHD = Path(os.environ.get("ARENA_ZENOHD") or CACHE / f"zenohd-{VERSION}" / "bin" / "zenohd")
 
-pytestmark = [
-    pytest.mark.live,
-    pytest.mark.skipif(
-        not os.access(ZENOHD, os.X_OK),
-        reason=f"no stock zenohd {VERSION} at {ZENOHD}: build it with docker/zenohd.sh",
-    ),
-]
+LISTENER = CACHE / "rust-listener-target" / "release" / "arena-listener"
+
+pytestmark = pytest.mark.live
 
 
+@pytest.mark.skipif(
+    not os.access(ZENOHD, os.X_OK),
+    reason=f"no stock zenohd {VERSION} at {ZENOHD}: build it with docker/zenohd.sh",
+)
 def test_the_fleet_flies_through_the_stock_router_with_its_access_control(tmp_path):
     arena = LiveArena(tmp_path)
     try:
@@ -69,5 +71,37 @@ def test_the_fleet_flies_through_the_stock_router_with_its_access_control(tmp_pa
         # zenohd enforces the arena's users: no credential, no session
         with pytest.raises(zenoh.ZError):
             zs.open_session(connect=[arena.endpoint], timeout_ms=2000).close()
+    finally:
+        arena.close()
+
+
+@pytest.mark.skipif(
+    not os.access(LISTENER, os.X_OK),
+    reason=f"no Rust listener at {LISTENER}: build it with docker/rust-listener.sh",
+)
+def test_a_rust_client_reads_the_telemetry_from_the_documented_keys(tmp_path):
+    arena = LiveArena(tmp_path)
+    try:
+        ids = arena.start_fleet(1, "hover")
+        arena.wait(lambda: arena.all_flying(ids), 120.0, "v01 flying")
+        cred = arena.credential("observer")
+        out = subprocess.run(
+            [str(LISTENER), arena.endpoint, arena.arena, cred.user, cred.password, "20"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        lines = out.stdout.splitlines()
+        assert len(lines) == 20, out.stdout
+        for line in lines:
+            m = re.fullmatch(
+                r"arena/fma/vehicle/v01/telemetry id=v01 phase=(\w+) z=([-\d.]+)", line
+            )
+            assert m and m.group(1) == "offboard" and float(m.group(2)) > 0.7, line
+        # without a credential the router admits no one, Rust clients included
+        bad = subprocess.run(
+            [str(LISTENER), arena.endpoint, arena.arena, cred.user, "wrong", "1"],
+            capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+        assert bad.returncode != 0 and not bad.stdout
     finally:
         arena.close()
