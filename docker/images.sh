@@ -2,6 +2,8 @@
 # Build the arena's images on a machine with a Docker engine and no container registry.
 #   docker/images.sh            base image (if missing or stale), wheels, zenoh-arena:latest
 #   docker/images.sh base       the base image only
+#   docker/images.sh zenohd     zenoh-arena-zenohd:<version>: the stock router (docker/zenohd.sh
+#                               builds it, about 9 minutes the first time) on the base
 # 1. Base: debootstrap a minimal Debian bookworm (Python 3.11, venv) into a folder and
 #    `docker import` it as zenoh-arena-base:bookworm, labelled with this script's recipe hash; an
 #    image with the same label is reused. Needs root and Debian's debootstrap (installed if absent).
@@ -64,8 +66,22 @@ image() {
   say "zenoh-arena:latest built in $(( $(date +%s) - t0 )) s, $(docker image inspect -f '{{.Size}}' zenoh-arena:latest | awk '{printf "%.0f MB", $1/1e6}')"
 }
 
+zenohd() {
+  local bin version ctx t0
+  t0=$(date +%s)
+  bin=$(docker/zenohd.sh)
+  version=$("$PY" -c 'import importlib.metadata as m; print(m.version("eclipse-zenoh"))')
+  ctx=$(mktemp -d)
+  trap 'rm -rf "$ctx"' RETURN
+  cp "$bin" "$ctx/zenohd"
+  docker build -q -f docker/Dockerfile.zenohd --build-arg BASE="$BASE" \
+    -t "zenoh-arena-zenohd:$version" "$ctx" >/dev/null
+  say "zenoh-arena-zenohd:$version built in $(( $(date +%s) - t0 )) s"
+}
+
 case "${1:-all}" in
   base) base ;;
+  zenohd) base; zenohd ;;
   all) base; wheels; image ;;
-  *) say "unknown step ${1} (base, all)"; exit 2 ;;
+  *) say "unknown step ${1} (base, zenohd, all)"; exit 2 ;;
 esac

@@ -9,6 +9,7 @@ after a failure. :data:`REASON` is why these tests cannot run here (None: they c
 
 from __future__ import annotations
 
+import importlib.metadata
 import io
 import os
 import shutil
@@ -28,6 +29,10 @@ from channels import session as zs
 ROOT = Path(__file__).resolve().parent.parent
 DOCKER = ROOT / "docker"
 IMAGE = "zenoh-arena:latest"
+VERSION = importlib.metadata.version("eclipse-zenoh")
+CACHE = Path(os.environ.get("ARENA_CACHE", "/var/cache/zenoh-arena"))
+ZENOHD = Path(os.environ.get("ARENA_ZENOHD") or CACHE / f"zenohd-{VERSION}" / "bin" / "zenohd")
+"""The stock router docker/zenohd.sh builds (its default cache)."""
 
 
 def compose_tool() -> list[str] | None:

@@ -181,7 +181,7 @@ def test_zenohd_override_runs_the_stock_router_of_our_zenoh_version():
     over = load_compose(ZENOHD)["services"]
     assert set(over) == {"router"}  # nothing else changes
     router = {**base["router"], **over["router"]}  # compose's merge for these keys
-    assert router["image"] == f"eclipse/zenoh:{version('eclipse-zenoh')}"
+    assert interpolate(router["image"], {}) == f"eclipse/zenoh:{version('eclipse-zenoh')}"
     assert "build" not in router  # else compose would build our Dockerfile under zenohd's tag
     cmd = router["command"]  # arguments to the image's entrypoint, /zenohd
     assert cmd[0] != "arena" and "zenohd" not in cmd[0]

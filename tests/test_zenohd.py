@@ -8,21 +8,16 @@ repository); a test whose binary has not been built is skipped with that reason.
 
 from __future__ import annotations
 
-import importlib.metadata
 import os
 import re
 import subprocess
-from pathlib import Path
 
 import pytest
 import zenoh
+from docker_helpers import CACHE, VERSION, ZENOHD
 from live_helpers import ARENA, ROOT, LiveArena, wait_port
 
 from channels import session as zs
-
-VERSION = importlib.metadata.version("eclipse-zenoh")
-CACHE = Path(os.environ.get("ARENA_CACHE", "/var/cache/zenoh-arena"))
-ZENOHD = Path(os.environ.get("ARENA_ZENOHD") or CACHE / f"zenohd-{VERSION}" / "bin" / "zenohd")
 
 LISTENER = CACHE / "rust-listener-target" / "release" / "arena-listener"
 
