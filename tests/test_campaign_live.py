@@ -300,3 +300,15 @@ def test_ctrl_c_stops_every_process(tmp_path):
                 os.killpg(k, signal.SIGKILL)
             except (ProcessLookupError, PermissionError):
                 pass
+
+
+def test_outcomes_agree_but_for_one_trial_across_the_landing_boundary():
+    from arena.campaign.live.agreement import outcomes_agree
+
+    assert outcomes_agree(
+        {"landed": 1, "floor_in_landing": 2}, {"landed": 2, "floor_in_landing": 1}
+    )
+    assert outcomes_agree({"landed": 3, "ballistic": 0}, {"landed": 3})
+    assert not outcomes_agree({"landed": 3}, {"landed": 1, "floor_in_landing": 2})  # two cross
+    assert not outcomes_agree({"landed": 3}, {"landed": 2, "floor_in_hover": 1})
+    assert not outcomes_agree({"landed": 3}, {"landed": 2})

@@ -37,6 +37,25 @@ TOLERANCE: dict[str, float] = {
     "t_onset": 0.10,  # s
 }
 
+LANDING_BOUNDARY = frozenset({"landed", "floor_in_landing"})
+"""Two outcomes split by one time: floor contact before or after 0.1 s ahead of the crash
+landing's planned end (arena.campaign.metrics). A trial whose contact lies a few ms from it falls
+on either side by the timing noise above, so one trial per case may cross it (time_to_floor
+still has to agree within its tolerance)."""
+
+
+def outcomes_agree(sim: dict[str, int], live: dict[str, int]) -> bool:
+    """The same outcome counts, but for at most one trial across the landing boundary."""
+    if sim == live:
+        return True
+    names = set(sim) | set(live)
+    others = [n for n in names if n not in LANDING_BOUNDARY]
+    if any(sim.get(n, 0) != live.get(n, 0) for n in others):
+        return False
+    swapped = abs(sim.get("landed", 0) - live.get("landed", 0))
+    total = sum(sim.get(n, 0) for n in LANDING_BOUNDARY)
+    return swapped <= 1 and total == sum(live.get(n, 0) for n in LANDING_BOUNDARY)
+
 
 def agreement(sim_summary: dict, live_summary: dict, tolerance: dict | None = None) -> list[dict]:
     """Per case and column: sim mean, live mean, |difference|, tolerance, within it.
@@ -44,7 +63,8 @@ def agreement(sim_summary: dict, live_summary: dict, tolerance: dict | None = No
     The difference of time_offboard and time_to_floor is taken after the expected offset
     ``mocap_timeout_s - SIM_MOCAP_TIMEOUT`` (the live ground station detects the outage later).
 
-    Outcomes are compared as counts (``column`` "outcomes", tolerance 0: the same)."""
+    Outcomes are compared as counts (``column`` "outcomes"): the same, but for one trial per case
+    across the landing boundary (:func:`outcomes_agree`)."""
     tol = TOLERANCE if tolerance is None else tolerance
     lag = live_summary.get("live", {}).get("mocap_timeout_s", MOCAP_TIMEOUT) - SIM_MOCAP_TIMEOUT
     expected = {"time_offboard": lag, "time_to_floor": lag}  # the later detection, by design
@@ -53,7 +73,7 @@ def agreement(sim_summary: dict, live_summary: dict, tolerance: dict | None = No
         out.append(
             dict(
                 case=cs["name"], column="outcomes", sim=cs["outcomes"], live=cl["outcomes"],
-                diff=None, tol=0, ok=cs["outcomes"] == cl["outcomes"],
+                diff=None, tol=0, ok=outcomes_agree(cs["outcomes"], cl["outcomes"]),
             )
         )  # fmt: skip
         for col, t in tol.items():
@@ -77,8 +97,8 @@ def agreement_table(rows: list[dict]) -> str:
     for r in rows:
         if r["column"] == "outcomes":
             f = lambda o: ", ".join(f"{k} {v}" for k, v in o.items() if v) or "-"  # noqa: E731
-            lines.append(f"| {r['case']} | outcomes | {f(r['sim'])} | {f(r['live'])} | | same | "
-                         f"{'yes' if r['ok'] else 'NO'} |")  # fmt: skip
+            lines.append(f"| {r['case']} | outcomes | {f(r['sim'])} | {f(r['live'])} | "
+                         f"| same ±1 landing | {'yes' if r['ok'] else 'NO'} |")  # fmt: skip
             continue
         g = lambda x: "-" if x is None else f"{x:.4g}"  # noqa: E731
         lines.append(
