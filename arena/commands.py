@@ -457,6 +457,12 @@ def cmd_up(args) -> int:
         raise _usage(f"--speed must be in 0..5 m/s, got {args.speed}")
     if args.per_process < 0:
         raise _usage(f"--per-process must be >= 0, got {args.per_process}")
+    from channels.runtime import rt_priority
+
+    try:
+        rt_priority()  # every child reads it: one line here, not a traceback from each
+    except ValueError as exc:
+        raise _usage(str(exc)) from None
     _model(args.model)  # refuse a bad model before anything starts
     return launcher.up(
         model=args.model or [],

@@ -164,12 +164,7 @@ def run(
                         attach(g.add(vid, t))
                     else:
                         g.remove(vid, t)
-                while (s := grounds.try_recv()) is not None:
-                    try:
-                        _, other = keys.parse_alive(s.key_expr, arena)
-                    except ValueError:
-                        continue
-                    (g.grounds_alive.add if zs.is_put(s) else g.grounds_alive.discard)(other)
+                zs.track_alive(grounds, arena, g.grounds_alive)
                 if faults.poll():
                     for tr in g.by_index:
                         apply_faults(tr)

@@ -318,15 +318,7 @@ class VehicleProcess:
 
     def leases(self) -> None:
         """Ground stations coming and going, and their lease requests (messages.Lease)."""
-        while (s := self.owner_watch.try_recv()) is not None:
-            try:
-                _, owner = keys.parse_alive(s.key_expr, self.arena)
-            except ValueError:
-                continue
-            if zs.is_put(s):
-                self.owners_alive.add(owner)
-            else:
-                self.owners_alive.discard(owner)
+        zs.track_alive(self.owner_watch, self.arena, self.owners_alive)
         for h, sub in zip(self.hosted, self.lease_subs, strict=True):
             while (s := sub.try_recv()) is not None:
                 try:

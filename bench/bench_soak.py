@@ -14,14 +14,9 @@ in telemetry and its late 800 Hz steps. Not a test: docs/performance.md keeps th
 from __future__ import annotations
 
 import argparse
-import os
-import re
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -33,15 +28,10 @@ import zenoh  # noqa: E402
 from channels import credentials, keys  # noqa: E402
 from channels import messages as msg  # noqa: E402
 from channels import session as zs  # noqa: E402
+from tests.live_helpers import ArenaUp, free_port  # noqa: E402
 
 FAILSAFE = ("emergency_hover", "emergency_landing", "motors_off")
 FLEET_WINDOW = 0.2  # s: entries this close together are one event
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def main(argv=None) -> int:
@@ -51,39 +41,23 @@ def main(argv=None) -> int:
     ap.add_argument("--status-every", type=float, default=30.0)
     ap.add_argument("--no-dashboard", action="store_true")
     a = ap.parse_args(argv)
-    state = Path(tempfile.mkdtemp(prefix="bench-soak-"))
-    env = {**os.environ, credentials.STATE_ENV: str(state), "PYTHONUNBUFFERED": "1"}
-    port, dport = free_port(), free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    argv_up = [sys.executable, "-m", "arena", "up", "--vehicles", str(a.vehicles)]
-    argv_up += ["--router-port", str(port), "--dashboard-port", str(dport), "--mission", "hover"]
-    argv_up += ["--no-dashboard"] if a.no_dashboard else []
-    up = subprocess.Popen(
-        argv_up, cwd=ROOT, env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
-    )
-    lines: list[str] = []
-    flying = threading.Event()
-
-    def read() -> None:
-        for line in up.stderr:
-            lines.append(line)
-            if re.search(r"all \d+ vehicles in offboard flight", line):
-                flying.set()
-
-    threading.Thread(target=read, daemon=True).start()
+    up = ArenaUp(
+        a.vehicles,
+        "--mission", "hover", "--dashboard-port", str(free_port()),
+        *(["--no-dashboard"] if a.no_dashboard else []),
+        state=Path(tempfile.mkdtemp(prefix="bench-soak-")),
+    )  # fmt: skip
     session = None
     entries: list[tuple[float, str, str]] = []  # (wall time, id, reason)
     status_s: list[float] = []
     cmd_gap: dict[str, float] = {}
     late: dict[str, tuple[int, int]] = {}  # id -> (late steps at start, latest)
     try:
-        t0 = time.monotonic()
-        while not flying.is_set():
-            if up.poll() is not None or time.monotonic() - t0 > 300:
-                raise RuntimeError("arena up did not fly:\n" + "".join(lines[-20:]))
-            time.sleep(0.1)
-        store = credentials.ensure(state)
-        session = zs.open_session(connect=[ep], credential=store.for_role("observer", "fma"))
+        up.wait_flying()
+        store = credentials.load(up.env[credentials.STATE_ENV])
+        session = zs.open_session(
+            connect=[up.endpoint], credential=store.for_role("observer", "fma")
+        )
         sub = session.declare_subscriber(
             keys.telemetry("fma", "*"), zenoh.handlers.RingChannel(100_000)
         )
@@ -93,8 +67,8 @@ def main(argv=None) -> int:
         t_status = t_start + a.status_every
         first = True
         while time.monotonic() < t_end:
-            if up.poll() is not None:
-                raise RuntimeError("arena up exited:\n" + "".join(lines[-20:]))
+            if up.proc.poll() is not None:
+                raise RuntimeError("arena up exited:\n" + "".join(up.lines[-20:]))
             while (s := sub.try_recv()) is not None:
                 try:
                     tel = msg.decode(s.payload.to_bytes(), msg.Telemetry)
@@ -115,21 +89,14 @@ def main(argv=None) -> int:
             if time.monotonic() >= t_status:
                 t_status += a.status_every
                 ts = time.monotonic()
-                subprocess.run(
-                    [sys.executable, "-m", "arena", "status", "--connect", ep],
-                    cwd=ROOT, env=env, stdout=subprocess.DEVNULL, check=True,
-                )  # fmt: skip
+                subprocess.run(up.tool("status"), cwd=ROOT, env=up.env,
+                               stdout=subprocess.DEVNULL, check=True)  # fmt: skip
                 status_s.append(time.monotonic() - ts)
             time.sleep(0.01)
     finally:
         if session is not None:
             session.close()
-        if up.poll() is None:
-            up.send_signal(signal.SIGINT)
-            try:
-                up.wait(30)
-            except subprocess.TimeoutExpired:
-                up.kill()
+        up.stop()
     events: list[list[tuple[float, str, str]]] = []
     for e in sorted(entries):
         if events and e[0] - events[-1][-1][0] <= FLEET_WINDOW:

@@ -71,8 +71,7 @@ class FaultBoard:
             else None
         )
         if fetch:
-            self._drain_alive()
-            for f in fetch_faults(session, arena, timeout=0.5, live=self.live):
+            for f in fetch_faults(session, arena, timeout=0.5, local=self._local):
                 self.table.apply(f)
 
     @property
@@ -83,21 +82,10 @@ class FaultBoard:
         """Is vehicle ``vid`` alive in the arena (a fault may target it)?"""
         return vid in self.vehicles or (self._local is not None and self._local(vid))
 
-    def _drain_alive(self) -> None:
-        while (s := self._alive.try_recv()) is not None:
-            try:
-                _, vid = keys.parse_alive(s.key_expr, self.arena)
-            except ValueError:
-                continue
-            if zs.is_put(s):
-                self.vehicles.add(vid)
-            else:
-                self.vehicles.discard(vid)
-
     def poll(self) -> bool:
         """Drain events and queries; True if the active set changed."""
         v0 = self.table.version
-        self._drain_alive()
+        zs.track_alive(self._alive, self.arena, self.vehicles)
         now = time.time()
         while (s := self._sub.try_recv()) is not None:
             ev = self.receiver.accept(s.key_expr, s.payload.to_bytes(), now, self.live)
@@ -128,11 +116,19 @@ class FaultBoard:
 
 
 def fetch_faults(
-    session, arena: str, timeout: float = 1.0, live: Callable[[str], bool] = lambda vid: True
+    session, arena: str, timeout: float = 1.0, local: Callable[[str], bool] | None = None
 ) -> list[Fault]:
     """The union of the active lists of every board that answers (late-joiner view); a fault
-    :func:`channels.faults.check_fault` refuses (or whose target ``live`` denies) is left out."""
+    :func:`channels.faults.check_fault` refuses is left out. Its target must be alive now: the
+    vehicle tokens are asked for first (a fresh subscription would not have heard them yet), and
+    ``local`` names this process's own vehicles."""
     out: dict[str, Fault] = {}
+    found = zs.alive_keys(session, keys.alive(arena, "vehicle", "*"), timeout)
+    vehicles = {keys.parse_alive(k)[1] for k in found}
+
+    def live(vid: str) -> bool:
+        return vid in vehicles or (local is not None and local(vid))
+
     now = time.time()
     try:
         replies = session.get(list_key(arena), timeout=timeout)

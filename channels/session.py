@@ -416,6 +416,22 @@ def is_put(sample: zenoh.Sample) -> bool:
     return sample.kind == zenoh.SampleKind.PUT
 
 
+def track_alive(sub, arena: str, ids: set[str]) -> None:
+    """Drain a :func:`liveliness_subscriber` of ``alive/<role>/<id>`` keys into ``ids``, the ids
+    whose token is alive (a key of another shape is ignored)."""
+    from channels import keys
+
+    while (s := sub.try_recv()) is not None:
+        try:
+            _, ident = keys.parse_alive(s.key_expr, arena)
+        except ValueError:
+            continue
+        if is_put(s):
+            ids.add(ident)
+        else:
+            ids.discard(ident)
+
+
 # --- queries --------------------------------------------------------------------------------------
 
 

@@ -177,9 +177,7 @@ class Dashboard:
         return f"vehicle/{vid}" in self.alive
 
     def _fetch_active(self) -> None:
-        found = zs.alive_keys(self.session, keys.alive(self.arena, "vehicle", "*"), 0.5)
-        vehicles = {keys.parse_alive(k)[1] for k in found}
-        for f in fault_board.fetch_faults(self.session, self.arena, 0.5, vehicles.__contains__):
+        for f in fault_board.fetch_faults(self.session, self.arena, timeout=0.5):
             self.table.apply(f)
             self.fleet.log.add_event(f, action="active")
 
@@ -311,7 +309,6 @@ def open_dashboard_session(
 ) -> zenoh.Session:
     """A client session to the arena's router at ``connect`` (as ``credential``, an operator's);
     waits for a router to appear."""
-    from channels import session as zs
 
     endpoint = connect or zs.LOOPBACK_ROUTER
     deadline = time.monotonic() + timeout

@@ -25,6 +25,7 @@ import zenoh
 from channels import credentials, keys
 from channels import messages as msg
 from channels import session as zs
+from tests.live_helpers import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCKER = ROOT / "docker"
@@ -84,14 +85,6 @@ def build_images() -> float:
     print(r.stderr.strip())
     _built.append(time.monotonic() - t0)
     return _built[0]
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Project:

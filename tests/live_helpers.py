@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import secrets
 import signal
 import socket
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -52,6 +54,47 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+class ArenaUp:
+    """`python -m arena up --vehicles N ...` on a free router port, as a user runs it, with its
+    own state directory; ``flying`` is set once it reports every vehicle in offboard flight.
+    :meth:`stop` sends Ctrl-C (SIGINT) and waits."""
+
+    def __init__(self, vehicles: int, *args: str, state: Path):
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.env = {**os.environ, credentials.STATE_ENV: str(state), "PYTHONUNBUFFERED": "1"}
+        argv = [*ARENA, "up", "--vehicles", str(vehicles), "--router-port", str(self.port), *args]
+        self.proc = subprocess.Popen(argv, cwd=ROOT, env=self.env, stderr=subprocess.PIPE,
+                                     stdout=subprocess.DEVNULL, text=True)  # fmt: skip
+        self.lines: list[str] = []
+        self.flying = threading.Event()
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line)
+            if re.search(r"all \d+ vehicles in offboard flight", line):
+                self.flying.set()
+
+    def wait_flying(self, timeout: float = 300.0) -> None:
+        t0 = time.monotonic()
+        while not self.flying.wait(0.1):
+            if self.proc.poll() is not None or time.monotonic() - t0 > timeout:
+                raise RuntimeError("arena up did not fly:\n" + "".join(self.lines[-20:]))
+
+    def tool(self, *args: str) -> list[str]:
+        """The argv of `arena <args>` against this arena."""
+        return [*ARENA, *args, "--connect", self.endpoint]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
 
 
 class LiveArena:

@@ -67,6 +67,13 @@ def test_arena_up_refuses_bad_arguments_in_one_line(capsys, argv):
     assert err.count("\n") == 0 and "error" in err and argv[1] in err, err
 
 
+def test_arena_up_refuses_a_bad_rt_priority_in_one_line(capsys, monkeypatch):
+    monkeypatch.setenv("ARENA_RT_PRIORITY", "x")
+    assert cli.main(["up", "--vehicles", "0", "--no-dashboard"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "ARENA_RT_PRIORITY='x'" in err, err
+
+
 def test_children_are_named_by_their_command_line():
     """`ps` tells the children apart: python -m arena vehicle --id v03 ..."""
     kids = launcher.plan(3, 7999, per_process=1)
