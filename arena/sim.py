@@ -24,7 +24,7 @@ from channels.link import LINK, transit
 from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure
 from vehicle import firmware, plant
 from vehicle.jit import jit
-from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, OFFBOARD
+from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, OFFBOARD, SOFT_LANDING
 from vehicle.records import Field, RecordSpec
 from vehicle.rng import seed_state
 from vehicle.rotation import euler_to_quat, quat_to_euler, quat_to_R
@@ -82,7 +82,7 @@ SIM = RecordSpec(
         Field("onset_speed", math.nan),
         Field("speed_after_hover", math.nan),
         Field("max_drift", 0.0),
-        Field("phase_time", 0.0, shape=(5,)),
+        Field("phase_time", 0.0, shape=(6,), doc="s in each phase (vehicle.phases)"),
         Field("k", 0, "i8", doc="next step index"),
     ],
 )
@@ -143,6 +143,7 @@ def new_batch(m: int, seeds: np.ndarray | int = 0) -> Batch:
     )
     for i, s in enumerate(seeds):
         b.ps["rng"][i] = seed_state(int(s), 1)
+        b.ps["accel_rng"][i] = seed_state(int(s), 6)
         b.ms["rng"][i] = seed_state(int(s), 2)
         b.link_cmd["rng"][i] = seed_state(int(s), 3)
         b.link_data["rng"][i] = seed_state(int(s), 4)
@@ -382,7 +383,7 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
                 )  # fmt: skip
                 u[0] = -1.0
         before = fw.phase
-        firmware.step(fw, fp, ps.gyro, t)
+        firmware.step(fw, fp, ps.gyro, ps.accel, t)
         plant.step(ps, pp, fw.f_cmd, t, dt)
         onset = not math.isnan(sm.t_onset)
         if onset:
@@ -452,7 +453,8 @@ def _observe(ps, fw, sm, before: int, dt: float) -> None:
     dx = ps.pos[0] - sm.onset_pos[0]
     dy = ps.pos[1] - sm.onset_pos[1]
     sm.max_drift = max(sm.max_drift, math.sqrt(dx * dx + dy * dy))
-    if before == EMERGENCY_HOVER and fw.phase == CRASH_LANDING and not ps.impacted:
+    landing = fw.phase == CRASH_LANDING or fw.phase == SOFT_LANDING
+    if before == EMERGENCY_HOVER and landing and not ps.impacted:
         sm.speed_after_hover = math.sqrt(ps.vel[0] ** 2 + ps.vel[1] ** 2 + ps.vel[2] ** 2)
 
 

@@ -50,7 +50,14 @@ import math
 from arena import estimator as est
 from arena import missions, offboard
 from vehicle.jit import jit
-from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, IDLE, MOTORS_OFF, OFFBOARD
+from vehicle.phases import (
+    CRASH_LANDING,
+    EMERGENCY_HOVER,
+    IDLE,
+    MOTORS_OFF,
+    OFFBOARD,
+    SOFT_LANDING,
+)
 from vehicle.records import Field, RecordSpec
 
 WAIT, TAKEOFF, TRANSIT, HOLD, MISSION, LANDING, LANDED, GROUNDED, DONE, LOST, DOWN = range(11)
@@ -187,7 +194,12 @@ def _lose(gs, ob, t: float) -> None:
 
 @jit
 def _flying(phase: int) -> bool:
-    return phase == OFFBOARD or phase == EMERGENCY_HOVER or phase == CRASH_LANDING
+    return (
+        phase == OFFBOARD
+        or phase == EMERGENCY_HOVER
+        or phase == CRASH_LANDING
+        or phase == SOFT_LANDING
+    )
 
 
 @jit

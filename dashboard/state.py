@@ -35,8 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vehicle import rotation
-
-PHASES = ("offboard", "emergency_hover", "crash_landing", "idle", "motors_off")
+from vehicle.phases import PHASES
 
 PHASE_COLORS: dict[str, tuple[int, int, int]] = {
     "offboard": (30, 100, 230),  # blue
@@ -44,6 +43,7 @@ PHASE_COLORS: dict[str, tuple[int, int, int]] = {
     "crash_landing": (20, 170, 60),  # green
     "idle": (140, 140, 140),  # grey
     "motors_off": (10, 10, 10),  # black
+    "soft_landing": (0, 160, 160),  # teal
 }
 PHASE_COLOR_NAMES = {
     "offboard": "blue",
@@ -51,6 +51,7 @@ PHASE_COLOR_NAMES = {
     "crash_landing": "green",
     "idle": "grey",
     "motors_off": "black",
+    "soft_landing": "teal",
 }
 UNKNOWN_COLOR = (200, 0, 200)  # magenta: a phase this dashboard does not know
 STALE_COLOR = (255, 170, 0)  # orange: used in the panel for a vehicle whose telemetry has stopped
@@ -59,7 +60,7 @@ LOST_COLOR = (90, 20, 140)  # violet: lost (no phase colour, the orange of stale
 
 # phases that raise the banner: the vehicle is no longer under offboard control and is in the air
 # or falling. "idle" (landed, motors off) is shown grey but is not an emergency in progress.
-EMERGENCY_PHASES = frozenset({"emergency_hover", "crash_landing", "motors_off"})
+EMERGENCY_PHASES = frozenset({"emergency_hover", "crash_landing", "soft_landing", "motors_off"})
 
 STALE_AFTER = 1.0  # s without telemetry before a vehicle is flagged stale
 

@@ -95,7 +95,7 @@ class Pair:
                 assert self.update() == [True, True]
             gyro = rng.normal(0.0, 0.01, 3)
             for j in range(2):
-                firmware.step(self.fw[j], self.fp[j], gyro, self.t)
+                firmware.step(self.fw[j], self.fp[j], gyro, np.zeros(3), self.t)
             self.k += 1
 
     def counters(self, i):

@@ -160,11 +160,11 @@ def test_power_on_window_is_abandoned_if_the_vehicle_flies_first():
     fw, fp = firmware.new(1)
     fw["gyro_bias_hat"] = (0.001, 0.002, 0.003)
     for k in range(800):  # 1 s idle
-        firmware.step(fw[0], fp[0], np.array([0.5, 0.5, 0.5]), k * hb.DT)
+        firmware.step(fw[0], fp[0], np.array([0.5, 0.5, 0.5]), np.zeros(3), k * hb.DT)
     assert not fw["poweron_cal_done"][0]
     assert firmware.receive_command(fw[0], fp[0], 1, hb.G, 0, 0, 0, True, 800 * hb.DT)
     for k in range(800, 4000):
-        firmware.step(fw[0], fp[0], np.array([0.5, 0.5, 0.5]), k * hb.DT)
+        firmware.step(fw[0], fp[0], np.array([0.5, 0.5, 0.5]), np.zeros(3), k * hb.DT)
         if k % 20 == 0:
             firmware.receive_command(fw[0], fp[0], 2 + k, hb.G, 0, 0, 0, True, (k + 1) * hb.DT)
     assert fw["phase"][0] == OFFBOARD and fw["poweron_cal_done"][0]

@@ -71,7 +71,7 @@ def test_rate_estimator_inside_firmware_step_uses_the_mixer_thrusts():
     assert firmware.receive_command(fw[0], fp[0], 1, 10.5, 0.8, -0.6, 0.3, True, 0.0)
     rate0 = fw["rate_hat"][0].copy()
     gyro = np.array([0.12, -0.07, 0.01])
-    firmware.step(fw[0], fp[0], gyro, 0.001)
+    firmware.step(fw[0], fp[0], gyro, np.zeros(3), 0.001)
     f = fw["f_cmd"][0] * fw["gamma_hat"][0]
     assert np.all((f > hb.F_MIN) & (f < hb.F_MAX))  # not saturated: the command is followed
     inertia = np.array([hb.I_XX, hb.I_YY, hb.I_ZZ])
@@ -240,7 +240,7 @@ def test_collective_thrust_30_through_the_mixer(phase, accel, theta, phi):
         2 * hb.ZETA * hb.OMEGA_N * phi * hb.G / hb.OMEGA_N**2,
         0.0,
     )
-    firmware.step(fw[0], fp[0], np.zeros(3), 0.01)
+    firmware.step(fw[0], fp[0], np.zeros(3), np.zeros(3), 0.01)
     assert fw["phase"][0] == phase
     f = fw["f_cmd"][0] * fw["gamma_hat"][0]  # what the rotors give if gamma_hat is right
     assert np.all((fw["f_cmd"][0] > hb.F_MIN) & (fw["f_cmd"][0] < hb.F_MAX))

@@ -95,7 +95,7 @@ class Driver:
             args = [st[n] for n in names]
             assert firmware.receive_update(fw, fp, self.upd_seq, *args, False, t)
             self.t_next_upd += UPD_PERIOD
-        firmware.step(fw, fp, np.zeros(3), t)
+        firmware.step(fw, fp, np.zeros(3), np.zeros(3), t)
         self.motors.append((t, int(fw["phase"]), bool(np.all(self.fw["f_cmd"][0] == 0.0))))
         self.k += 1
 

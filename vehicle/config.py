@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import re
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgspec
 
@@ -30,6 +30,7 @@ def Range(lo: float, hi: float, *, lo_open: bool = False) -> object:  # used as 
 
 NonNeg = Annotated[float, msgspec.Meta(ge=0.0, le=1e3)]
 Offset = Annotated[float, msgspec.Meta(ge=-0.2, le=0.2)]
+AccelBias = Annotated[float, msgspec.Meta(ge=-2.0, le=2.0)]
 
 
 class Vehicle(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -52,6 +53,10 @@ class Vehicle(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     motor_tau: Range(0.0, 0.5) = 0.0  # s, first-order motor lag
     # sensors
     gyro_noise: Range(0.0, 0.1) = 0.0  # rad/s/sqrt(Hz), white-noise density
+    # accelerometer (the paper firmware ignores it): hb.ACCEL_NOISE_DENSITY, hb.ACCEL_BIAS_RESIDUAL
+    accel_noise: Range(0.0, 1.0) = 0.0  # m/s^2/sqrt(Hz), white-noise density per axis
+    accel_bias_sigma: Range(0.0, 2.0) = 0.0  # m/s^2, std per axis of the residual bias, per trial
+    accel_bias: tuple[AccelBias, AccelBias, AccelBias] = (0.0, 0.0, 0.0)  # m/s^2, the vehicle's own
     mocap_pos_noise: Range(0.0, 0.1) = 0.0  # m, 1 sigma
     mocap_att_noise_deg: Range(0.0, 10.0) = 0.0  # deg, 1 sigma per axis
     # the ground station's drag feed-forward: true = the vehicle's own rotor_drag and
@@ -71,8 +76,37 @@ IDEAL_VEHICLE = Vehicle()
 """The paper's vehicle model: no drag, no bias, no noise, no inflow, thrust factors exact."""
 
 
+PROFILES = ("paper", "aided")
+Profile = Literal[PROFILES]
+
+
+class Aided(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The aided profile (docs/model.md#the-aided-profile): the paper's fail-safe with the
+    accelerometer, each part switchable on its own. Its defaults are documented there."""
+
+    lateral_drag: bool = True  # speed and tilt observed through the rotor drag (vehicle.observer)
+    thrust_feedback: bool = True  # collective on the measured specific force (vehicle.vertical)
+    soft_landing: bool = True  # descend at descent_rate until touchdown (vehicle.landing)
+    learning: bool = True  # identify drag, biases, thrust factor, rate offset (vehicle.learner)
+    drag: Range(0.0, 10.0, lo_open=True) = hb.ROTOR_DRAG  # 1/s, k_d assumed until identified
+    drag_quad: Range(0.0, 10.0) = hb.FRAME_DRAG_XY  # 1/m, frame drag assumed (not identified)
+    drag_error: Range(-0.9, 9.0) = 0.0  # k_d used = (1 + this) x identified: robustness studies
+    observer_omega: Range(0.0, 20.0, lo_open=True) = 1.0  # rad/s, triple pole of the observer
+    k_z: Range(0.0, 100.0) = 9.0  # 1/s^2, height hold in the emergency hover (omega 3, zeta 1)
+    k_vz: Range(0.0, 100.0) = 6.0  # 1/s, vertical-speed hold
+    k_sf: Range(0.0, 200.0) = 20.0  # 1/s, specific-force loop on the collective
+    descent_rate: Range(0.05, 3.0) = 0.5  # m/s, soft landing
+    touchdown_accel: Range(0.5, 100.0) = 5.0  # m/s^2, specific-force jump that counts as impact
+    touchdown_still: Range(0.05, 5.0) = 0.25  # s without motion after the impact
+    landing_margin: Range(0.0, 60.0) = 2.0  # s beyond twice the expected descent: timeout
+    zeta: Range(0.0, 10.0, lo_open=True) | None = None  # (24) gains; None: the [firmware] ones
+    omega_n: Range(0.0, 50.0, lo_open=True) | None = None
+
+
 class Firmware(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     """Onboard parameters (vehicle.firmware FIRMWARE_PARAMS); defaults are the paper's."""
+
+    profile: Profile = "paper"  # "paper": Sec. IV exactly; "aided": with the accelerometer
 
     zeta: Range(0.0, 10.0, lo_open=True) = hb.ZETA  # damping ratio, eq (24)
     omega_n: Range(0.0, 50.0, lo_open=True) = hb.OMEGA_N  # rad/s, eq (24)
@@ -86,12 +120,14 @@ class Firmware(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     gate_max_update_age: Range(0.0, 3600.0, lo_open=True) = hb.GATE_MAX_UPDATE_AGE  # s
     gate_max_angle_deg: Range(0.0, 180.0, lo_open=True) = 60.0  # hb.GATE_MAX_ANGLE, Sec. IV-C
     gate_max_speed: Range(0.0, 100.0, lo_open=True) = hb.GATE_MAX_SPEED  # m/s
+    aided: Aided = msgspec.field(default_factory=Aided)  # [firmware.aided], used by "aided" only
 
 
-def firmware_fields(fw: Firmware) -> dict[str, float]:
+def firmware_fields(fw: Firmware, profile: str | None = None) -> dict[str, float]:
     """The [firmware] table as FIRMWARE_PARAMS fields, for the simulator's records and the live
-    vehicle process's overrides alike."""
-    return {
+    vehicle process's overrides alike, flown with ``profile`` (default: the table's own)."""
+    profile = fw.profile if profile is None else profile
+    out = {
         "zeta": fw.zeta,
         "omega_n": fw.omega_n,
         "k_q": fw.k_q,
@@ -105,6 +141,34 @@ def firmware_fields(fw: Firmware) -> dict[str, float]:
         "gate_max_angle": math.radians(fw.gate_max_angle_deg),
         "gate_max_speed": fw.gate_max_speed,
     }
+    if profile == "aided":
+        a = fw.aided
+        wo = a.observer_omega
+        out.update(
+            profile=PROFILES.index("aided"),
+            lateral_drag=a.lateral_drag,
+            thrust_feedback=a.thrust_feedback,
+            soft_landing=a.soft_landing,
+            learning=a.learning,
+            drag_lin=a.drag,
+            drag_quad=a.drag_quad,
+            drag_error=a.drag_error,
+            obs_l1=3.0 * wo,  # (s + wo)^3 = s^3 + L1 s^2 + g L2 s + g L3, vehicle.observer
+            obs_l2=3.0 * wo * wo / hb.G,
+            obs_l3=wo**3 / hb.G,
+            k_z=a.k_z,
+            k_vz=a.k_vz,
+            k_sf=a.k_sf,
+            descent_rate=a.descent_rate,
+            touchdown_accel=a.touchdown_accel,
+            touchdown_still=a.touchdown_still,
+            landing_margin=a.landing_margin,
+        )
+        if a.zeta is not None:
+            out["zeta"] = a.zeta
+        if a.omega_n is not None:
+            out["omega_n"] = a.omega_n
+    return out
 
 
 def is_ideal(v: Vehicle) -> bool:

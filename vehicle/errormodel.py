@@ -26,6 +26,7 @@ class ErrorDraw:
     model: Vehicle = IDEAL_VEHICLE
     gyro_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # rad/s, residual
     gamma: np.ndarray = field(default_factory=lambda: np.ones(4))  # true thrust factors
+    accel_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s^2, residual
 
 
 def draw_errors(seed: int, v: Vehicle) -> tuple[np.ndarray, np.ndarray]:
@@ -39,6 +40,14 @@ def draw_errors(seed: int, v: Vehicle) -> tuple[np.ndarray, np.ndarray]:
     return bias, gamma
 
 
+def draw_accel_bias(seed: int, v: Vehicle) -> np.ndarray:
+    """The accelerometer's residual bias (3,) for one trial or vehicle: its own accel_bias plus
+    N(0, accel_bias_sigma) per axis, from a stream apart from :func:`draw_errors`' (so adding an
+    accelerometer to a model leaves its gyro and thrust-factor draws as they were)."""
+    z = np.random.default_rng([seed, 2]).standard_normal(3)
+    return np.asarray(v.accel_bias, dtype=float) + v.accel_bias_sigma * z
+
+
 def vehicle_seed(seed: int, vid: str) -> int:
     """A 63-bit seed for vehicle ``vid`` of a fleet seeded ``seed``: deterministic across runs and
     hosts (crc32 of the id, not Python's salted hash), independent of how vehicles are packed into
@@ -50,11 +59,17 @@ def vehicle_seed(seed: int, vid: str) -> int:
 def draw_fleet(ids: list[str], model: Vehicle = IDEAL_VEHICLE, seed: int = 0) -> list[ErrorDraw]:
     """Per vehicle: the model and its own draw, seeded by (``seed``, vehicle id), so the same
     vehicle gets the same errors whichever process hosts it."""
-    return [ErrorDraw(model, *draw_errors(vehicle_seed(seed, vid), model)) for vid in ids]
+    out = []
+    for vid in ids:
+        s = vehicle_seed(seed, vid)
+        out.append(ErrorDraw(model, *draw_errors(s, model), draw_accel_bias(s, model)))
+    return out
 
 
-def set_plant(pp, v: Vehicle, gyro_bias, gamma) -> None:
+def set_plant(pp, v: Vehicle, gyro_bias, gamma, accel_bias=(0.0, 0.0, 0.0)) -> None:
     """Fill one PLANT_PARAMS record (vehicle.plant) from the model and its drawn errors."""
+    pp["accel_noise"] = v.accel_noise
+    pp["accel_bias"] = accel_bias
     pp["rotor_drag"] = v.rotor_drag
     pp["rotor_drag_z"] = v.rotor_drag_z
     pp["hub_height"] = v.hub_height

@@ -52,7 +52,13 @@ def propagate(fw, fp, lx: float, ly: float, lz: float, c: float, gyro) -> None:
     if fw.ring_count < RING:
         fw.ring_count += 1
 
-    # (17) predict from the model moments, (18) correct with the bias-compensated gyro
+    rates(fw, fp, lx, ly, lz, gyro)
+
+
+@jit
+def rates(fw, fp, lx: float, ly: float, lz: float, gyro) -> None:
+    """(17) predict from the model moments, (18) correct with the bias-compensated gyro."""
+    dt = fp.dt
     lam = fp.lambda_
     p_minus = fw.rate_hat[0] + dt * lx / fp.I_xx
     q_minus = fw.rate_hat[1] + dt * ly / fp.I_yy

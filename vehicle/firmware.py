@@ -15,15 +15,17 @@ import math
 import numpy as np
 
 from vehicle import hummingbird as hb
-from vehicle import limits
+from vehicle import landing, learner, limits, observer, vertical
 from vehicle.calibration import accumulate
 from vehicle.emergency import collective_thrust, lateral_rate_commands, yaw_rate_command
 from vehicle.estimator import RING, RING_COLS, apply_update, propagate
 from vehicle.jit import jit
-from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, IDLE, OFFBOARD
+from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, IDLE, OFFBOARD, SOFT_LANDING
 from vehicle.rate_loop import motors_off, rate_loop
 from vehicle.records import Field, RecordSpec
 from vehicle.supervisor import TRANSITION_LOG, supervise
+
+PAPER, AIDED = 0, 1  # FIRMWARE_PARAMS.profile: vehicle.config.PROFILES
 
 FIRMWARE_PARAMS = RecordSpec(
     "firmware_params",
@@ -56,6 +58,29 @@ FIRMWARE_PARAMS = RecordSpec(
         Field("min_flying_height", 0.1, doc="m: below this last measured height, not flying"),
         Field("bias_cal_time", 2.0, doc="s of gyro averaging, Sec. V-B"),
         Field("auto_calibrate", True, "?", doc="recalibrate in stationary hover"),
+        # the aided profile (vehicle.config.Aided; all off: the paper's firmware)
+        Field("profile", PAPER, "i8", doc="0 paper, 1 aided (vehicle.config.PROFILES)"),
+        Field("lateral_drag", False, "?", doc="observe speed and tilt through the rotor drag"),
+        Field("thrust_feedback", False, "?", doc="collective on the measured specific force"),
+        Field("soft_landing", False, "?", doc="descend until touchdown instead of a timed fall"),
+        Field("learning", False, "?", doc="identify the systematic errors while mocap is there"),
+        Field("drag_lin", hb.ROTOR_DRAG, doc="k_d assumed until identified, 1/s"),
+        Field("drag_quad", hb.FRAME_DRAG_XY, doc="frame drag assumed, 1/m"),
+        Field("drag_error", 0.0, doc="k_d used = (1 + this) x identified"),
+        Field("obs_l1", 3.0, doc="observer gain on the speed, 1/s (triple pole at 1 rad/s)"),
+        Field("obs_l2", 3.0 / hb.G, doc="observer gain on the tilt, rad/m"),
+        Field("obs_l3", 1.0 / hb.G, doc="observer gain on the rate offset, rad/(m s)"),
+        Field("obs_after", 0.15, doc="s without an update before the observer corrects"),
+        Field("k_z", 9.0, doc="height hold, 1/s^2"),
+        Field("k_vz", 6.0, doc="vertical-speed hold, 1/s"),
+        Field("k_sf", 20.0, doc="specific-force loop, 1/s"),
+        Field("descent_rate", 0.5, doc="soft-landing descent, m/s"),
+        Field("touchdown_accel", 5.0, doc="specific-force jump that counts as an impact, m/s^2"),
+        Field("touchdown_still", 0.25, doc="s without motion after the impact"),
+        Field("landing_margin", 2.0, doc="s beyond twice the expected descent: timeout"),
+        Field("learn_sigma_a", 0.05, doc="1 sigma of one 0.1 s accelerometer sample, m/s^2"),
+        Field("learn_sigma_r", 0.03, doc="1 sigma of one rate-offset sample, rad/s"),
+        Field("learn_excitation", 10.0, doc="samples at 0.5 m/s before a speed term is used"),
     ],
 )
 
@@ -111,8 +136,48 @@ FIRMWARE_STATE = RecordSpec(
         Field("cal_gyro", 0.0, shape=(3,)),
         Field("cal_f", 0.0, shape=(4,)),
         Field("n_calibrations", 0, "i8"),
+        # the aided profile: observer, vertical loop, touchdown detector (vehicle.observer,
+        # vehicle.vertical, vehicle.landing)
+        Field("obs_d", 0.0, shape=(2,), doc="observed rate offset (p, q) beyond the learnt one"),
+        Field("rate_off", 0.0, shape=(2,), doc="learnt rate offset (p, q) in use, rad/s"),
+        Field("z_ref", 0.0, doc="height held in the emergency hover, m"),
+        Field("sf_int", 0.0, doc="specific-force loop integrator, m/s^2"),
+        Field("landing_deadline", 0.0, doc="soft landing: timeout, s"),
+        Field("td_az", 0.0, doc="low-passed body-z specific force, m/s^2"),
+        Field("td_sup", 0.0, doc="low-passed a^B_z - c_model: what the floor carries, m/s^2"),
+        Field("td_impact", False, "?"),
+        Field("td_t", 0.0, doc="time of the impact"),
+        Field("td_still", 0.0, doc="time stillness began"),
+        Field("touchdown", False, "?"),
+        # the learner (vehicle.learner): information form, and what it has identified
+        Field("ln_A", 0.0, shape=(3, 3), doc="information of (k_d, b_x, b_y)"),
+        Field("ln_b", 0.0, shape=(3,)),
+        Field("ln_rA", 0.0, shape=(2, 2, 2), doc="information of (b, c) per axis p, q"),
+        Field("ln_rb", 0.0, shape=(2, 2)),
+        Field("ln_nz", 0, "i8", doc="vertical samples"),
+        Field("ln_bz", 0.0, doc="sum of body-z bias samples"),
+        Field("ln_dg", 0.0, doc="sum of collective thrust-factor samples"),
+        Field("ln_acc", 0.0, shape=(3,), doc="accelerometer sum since the last update"),
+        Field("ln_c", 0.0, doc="c_model sum since the last update"),
+        Field("ln_off", 0.0, shape=(2,), doc="rate_off sum since the last update"),
+        Field("ln_n", 0, "i8"),
+        Field("ln_t", -math.inf, doc="time of the last update the learner saw"),
+        Field("ln_vz", 0.0, doc="its vertical speed"),
+        Field("kd_hat", hb.ROTOR_DRAG, doc="identified rotor drag, 1/s"),
+        Field("kd_ok", False, "?", doc="enough speed seen for kd_hat to be used"),
+        Field("accel_bias_hat", 0.0, shape=(3,), doc="identified accelerometer bias, m/s^2"),
+        Field("dgamma_hat", 0.0, doc="identified collective thrust-factor error"),
+        Field("off_hat", 0.0, shape=(2, 2), doc="rate offset (b, c) per axis: b + c x speed"),
+        Field("off_ok", False, "?", doc="enough speed seen for the c terms to be used"),
+        Field("n_learnt", 0, "i8", doc="update intervals the learner used"),
     ],
 )
+
+LEARNT = (
+    "ln_A", "ln_b", "ln_rA", "ln_rb", "ln_nz", "ln_bz", "ln_dg", "kd_hat", "kd_ok",
+    "accel_bias_hat", "dgamma_hat", "off_hat", "off_ok", "n_learnt",
+)  # fmt: skip
+"""FIRMWARE_STATE fields the learner keeps across flights (a power cycle, a new process)."""
 
 _MAX_C = limits.MAX_THRUST
 _MAX_RATE = limits.MAX_RATE
@@ -190,6 +255,8 @@ def receive_update(
         fw.stale_update += 1
         return False
     fw.upd_seq = seq
+    if fp.learning:
+        learner.learn(fw, fp, vx, vy, vz, phi, theta, t)
     apply_update(fw, fp, x, y, z, vx, vy, vz, phi, theta, psi)
     fw.t_update = t
     fw.z_meas = z
@@ -198,8 +265,12 @@ def receive_update(
 
 
 @jit
-def step(fw, fp, gyro, t: float) -> None:
-    """One onboard step at time t with this step's gyro sample (3,)."""
+def step(fw, fp, gyro, accel, t: float) -> None:
+    """One onboard step at time t with this step's gyro (3,) and accelerometer (3,) samples; the
+    paper profile ignores the accelerometer."""
+    if fp.profile == AIDED:
+        _step_aided(fw, fp, gyro, accel, t)
+        return
     supervise(fw, fp, t)
     ph = fw.phase
     if ph == OFFBOARD:
@@ -219,6 +290,38 @@ def step(fw, fp, gyro, t: float) -> None:
         motors_off(fw)
     propagate(fw, fp, fw.l_model[0], fw.l_model[1], fw.l_model[2], fw.c_model, gyro)
     accumulate(fw, fp, gyro, t)
+
+
+@jit
+def _step_aided(fw, fp, gyro, accel, t: float) -> None:
+    """The aided profile's step: the same order, with the accelerometer in the estimate
+    (vehicle.observer), the learnt rate offsets compensated in the emergency rate commands, the
+    collective on the vertical loop (vehicle.vertical) and the touchdown detector."""
+    supervise(fw, fp, t)
+    ph = fw.phase
+    if ph == OFFBOARD:
+        fw.rate_cmd[0] = fw.cmd_p
+        fw.rate_cmd[1] = fw.cmd_q
+        fw.rate_cmd[2] = fw.cmd_r
+        rate_loop(fw, fp, fw.cmd_c, fw.cmd_p, fw.cmd_q, fw.cmd_r)
+    elif ph == EMERGENCY_HOVER or ph == CRASH_LANDING or ph == SOFT_LANDING:
+        p_c, q_c = lateral_rate_commands(fw, fp)
+        # the rate loop holds rate_hat, which runs ahead of the true rate by the offsets
+        p_c += fw.rate_off[0] + fw.obs_d[0]
+        q_c += fw.rate_off[1] + fw.obs_d[1]
+        r_c = yaw_rate_command(fw, fp)
+        c = vertical.collective(fw, fp, ph, accel)
+        fw.rate_cmd[0] = p_c
+        fw.rate_cmd[1] = q_c
+        fw.rate_cmd[2] = r_c
+        rate_loop(fw, fp, c, p_c, q_c, r_c)
+    else:  # IDLE, MOTORS_OFF
+        motors_off(fw)
+    observer.propagate(fw, fp, fw.l_model[0], fw.l_model[1], fw.l_model[2], gyro, accel, t)
+    accumulate(fw, fp, gyro, t)
+    if fp.learning:
+        learner.accumulate(fw, accel)
+    landing.observe(fw, fp, accel, gyro, t)
 
 
 def transitions(fw_row) -> list[tuple[float, int, int, int]]:

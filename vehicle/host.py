@@ -177,13 +177,14 @@ def new_fleet(
     fw, fp = firmware.new(k, **(firmware_params or {}))
     pp = plant.PLANT_PARAMS.new(k, **plant_params)
     for i, d in enumerate(draws or []):
-        set_plant(pp[i], d.model, np.zeros(3), d.gamma)
+        set_plant(pp[i], d.model, np.zeros(3), d.gamma, d.accel_bias)
     fw["lease"] = NO_OWNER
     ps = plant.hover_state(k, 0.0)
     ps["on_floor"] = True
     for i, ((x, y), seed) in enumerate(zip(pads, seeds, strict=True)):
         ps["pos"][i] = (x, y, 0.0)
         ps["rng"][i] = seed_state(seed & 0x7FFFFFFF, 1)
+        ps["accel_rng"][i] = seed_state(seed & 0x7FFFFFFF, 6)
     return fw, fp, ps, pp
 
 

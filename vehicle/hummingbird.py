@@ -50,6 +50,13 @@ MOTOR_TAU = 0.005  # s, first-order motor response [RotorPy tau_m]
 # ADXRS610-class MEMS rate gyro (the AscTec autopilot's): 0.05 deg/s/sqrt(Hz) noise density.
 GYRO_NOISE_DENSITY = 0.05 * 3.141592653589793 / 180  # rad/s/sqrt(Hz)
 
+# MPU-6000-class MEMS accelerometer [MPU-6000] (InvenSense PS-MPU-6000A-00 rev 3.4, Table 6.2:
+# noise power spectral density 400 ug/sqrt(Hz); zero-g level change over -40..85 C: +-35 mg x, y).
+# What a calibration at the flying temperature leaves: a few degrees of drift at ~0.3 mg/C plus the
+# calibration's own error, ~2 mg = 0.02 m/s^2 per axis (1 sigma).
+ACCEL_NOISE_DENSITY = 400e-6 * G  # m/s^2/sqrt(Hz), 3.9e-3
+ACCEL_BIAS_RESIDUAL = 0.02  # m/s^2, 1 sigma per axis after calibration
+
 # Onboard firmware defaults [Paper]
 DT = 1.25e-3  # s, onboard loop period, Sec. IV-A
 K_Q = 100.0  # 1/s, rate-loop gain, eq (26), Sec. IV-B

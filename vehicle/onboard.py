@@ -12,8 +12,9 @@ from vehicle.jit import jit
 
 @jit
 def cycle(fw, fp, ps, pp, t: float) -> None:
-    """Firmware on this step's gyro sample, then the plant under the new motor commands."""
-    firmware.step(fw, fp, ps.gyro, t)
+    """Firmware on this step's gyro and accelerometer samples, then the plant under the new
+    motor commands."""
+    firmware.step(fw, fp, ps.gyro, ps.accel, t)
     plant.step(ps, pp, fw.f_cmd, t, fp.dt)
 
 

@@ -22,7 +22,7 @@ import numpy as np
 from vehicle import hummingbird as hb
 from vehicle.jit import jit
 from vehicle.records import Field, RecordSpec
-from vehicle.rng import normal
+from vehicle.rng import normal, normal_stream
 
 PLANT_PARAMS = RecordSpec(
     "plant_params",
@@ -47,6 +47,8 @@ PLANT_PARAMS = RecordSpec(
         Field("inflow_gain", 0.0, doc="thrust change per axial airspeed, s/m"),
         Field("gyro_bias", 0.0, shape=(3,), doc="constant gyro bias (p, q, r), rad/s"),
         Field("gyro_noise", 0.0, doc="gyro white-noise density, rad/s/sqrt(Hz)"),
+        Field("accel_bias", 0.0, shape=(3,), doc="constant accelerometer bias, body axes, m/s^2"),
+        Field("accel_noise", 0.0, doc="accelerometer white-noise density, m/s^2/sqrt(Hz)"),
         Field("wind", 0.0, shape=(3,), doc="steady wind, m/s (airspeed = v - wind)"),
         Field(
             "arena_half", 5.0, doc="half-width of the arena, m: its nets hang at |x|, |y| = this"
@@ -67,6 +69,9 @@ PLANT_STATE = RecordSpec(
         Field("omega", 0.0, shape=(3,), doc="omega^B = (p, q, r), rad/s"),
         Field("f", 0.0, shape=(4,), doc="rotor thrusts now, N"),
         Field("gyro", 0.0, shape=(3,), doc="last gyro output, rad/s"),
+        Field(
+            "accel", 0.0, shape=(3,), doc="last accelerometer output: specific force, body, m/s^2"
+        ),
         Field("on_floor", False, "?"),
         Field("impacted", False, "?", doc="has touched down since the last lift-off"),
         Field("impact_t", math.nan, doc="time of the touchdown since the last lift-off, s"),
@@ -80,6 +85,7 @@ PLANT_STATE = RecordSpec(
         Field("rng", np.uint64(1), "u8"),
         Field("rng_has_spare", False, "?"),
         Field("rng_spare", 0.0),
+        Field("accel_rng", np.uint64(1), "u8", doc="the accelerometer's own noise stream"),
     ],
 )
 
@@ -99,11 +105,13 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
     Semi-implicit Euler for translation and the exact exponential map for attitude: at 800 Hz the
     integration error is far below the model errors studied here.
     """
+    v0x, v0y, v0z = s.vel[0], s.vel[1], s.vel[2]
+    qw, qx, qy, qz = s.quat[0], s.quat[1], s.quat[2], s.quat[3]
     if s.caught:
         _fall_from_net(s, p, t, dt)
         _sample_gyro(s, p, dt)
+        _sample_accel(s, p, qw, qx, qy, qz, v0x, v0y, v0z, dt)
         return
-    qw, qx, qy, qz = s.quat[0], s.quat[1], s.quat[2], s.quat[3]
     # body z axis b3 = R e3, and body x, y axes for drag
     r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
     r10 = 2.0 * (qx * qy + qw * qz)
@@ -164,6 +172,7 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
         if acc_z <= 0.0:
             _rest(s)
             _sample_gyro(s, p, dt)
+            _sample_accel(s, p, qw, qx, qy, qz, v0x, v0y, v0z, dt)
             return
         s.on_floor = False
         s.impacted = False  # lift-off: the next touchdown is a new impact
@@ -207,6 +216,7 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
     if s.pos[2] <= 0.0:
         _floor(s, t, dt)
     _sample_gyro(s, p, dt)
+    _sample_accel(s, p, qw, qx, qy, qz, v0x, v0y, v0z, dt)
 
 
 @jit
@@ -280,6 +290,37 @@ def _rest(s) -> None:
     for i in range(3):
         s.vel[i] = 0.0
         s.omega[i] = 0.0
+
+
+@jit
+def _sample_accel(s, p, qw, qx, qy, qz, v0x, v0y, v0z, dt: float) -> None:
+    """Accelerometer output = specific force in the body frame, R^T (x'' - g^I), over this step
+    (the change of velocity, so a floor impact shows as the spike it is), plus a constant bias
+    and white noise of density accel_noise (its own stream, so the gyro's draws do not move).
+
+    In flight its body-z component is thrust / mass and its x-y components are the rotor drag;
+    at rest on the floor it reads g along the vertical; in free fall, zero."""
+    sx = (s.vel[0] - v0x) / dt
+    sy = (s.vel[1] - v0y) / dt
+    sz = (s.vel[2] - v0z) / dt + p.g
+    # R^T s with R from the attitude the step started with
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r01 = 2.0 * (qx * qy - qw * qz)
+    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r02 = 2.0 * (qx * qz + qw * qy)
+    r12 = 2.0 * (qy * qz - qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    s.accel[0] = r00 * sx + r10 * sy + r20 * sz + p.accel_bias[0]
+    s.accel[1] = r01 * sx + r11 * sy + r21 * sz + p.accel_bias[1]
+    s.accel[2] = r02 * sx + r12 * sy + r22 * sz + p.accel_bias[2]
+    if p.accel_noise > 0.0:
+        sigma = p.accel_noise / math.sqrt(dt)
+        for i in range(3):
+            z, s.accel_rng = normal_stream(s.accel_rng)
+            s.accel[i] += sigma * z
 
 
 @jit

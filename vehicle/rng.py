@@ -54,3 +54,19 @@ def seed_state(seed: int, stream: int) -> np.uint64:
     z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & (2**64 - 1)
     z ^= z >> 31
     return np.uint64(z or 1)
+
+
+@jit
+def normal_stream(state: np.uint64) -> tuple[float, np.uint64]:
+    """A standard normal from a bare 64-bit xorshift64* state (no spare kept): a second stream in
+    one record that leaves the record's main stream (``rng``) untouched."""
+    x = state
+    x ^= x >> np.uint64(12)
+    x ^= x << np.uint64(25)
+    x ^= x >> np.uint64(27)
+    u1 = (float((x * _MULT) >> np.uint64(11)) + 1.0) * _INV53
+    x ^= x >> np.uint64(12)
+    x ^= x << np.uint64(25)
+    x ^= x >> np.uint64(27)
+    u2 = (float((x * _MULT) >> np.uint64(11)) + 1.0) * _INV53
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2), x

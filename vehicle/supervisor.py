@@ -6,6 +6,10 @@ emergency step the entry gate checks the estimate (last update < 2 s old, angles
 landing at 1 m/s^2 for sqrt(2 h / a) from the last measured height h, then idle. Whenever the
 cause clears (a fresh command without the flag) control returns to the offboard controller.
 
+The aided profile (``soft_landing``) adds a state: after the hover, SOFT_LANDING holds a descent
+rate until vehicle.landing detects the touchdown (then IDLE, reason touchdown), or until its
+deadline (then IDLE, reason landing_timeout: the motors are cut as the paper's landing ends).
+
 Beyond the paper: a vehicle that was not flying when the fault struck (its last measured height
 below ``min_flying_height``) goes idle instead of taking off on its own. Height, not the last
 commanded thrust, decides: a ground station may command little thrust for a moment in flight.
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+from vehicle import landing
 from vehicle.jit import jit
 from vehicle.phases import (
     CRASH_LANDING,
@@ -29,8 +34,11 @@ from vehicle.phases import (
     R_GATE_UPDATE_AGE,
     R_HOVER_ELAPSED,
     R_LANDING_ELAPSED,
+    R_LANDING_TIMEOUT,
     R_MOCAP_LOST,
     R_NOT_FLYING,
+    R_TOUCHDOWN,
+    SOFT_LANDING,
 )
 
 TRANSITION_LOG = 32  # transitions kept per vehicle (a ring; n_transitions counts all)
@@ -51,7 +59,15 @@ def supervise(fw, fp, t: float) -> None:
     if cause_clear:
         transition(fw, t, OFFBOARD, R_CAUSE_CLEARED)
         return
-    if ph == EMERGENCY_HOVER and t - fw.phase_t0 >= fp.hover_time:
+    if ph == EMERGENCY_HOVER and t - fw.phase_t0 >= fp.hover_time and fp.soft_landing:
+        landing.start(fw, fp, t)
+        transition(fw, t, SOFT_LANDING, R_HOVER_ELAPSED)
+    elif ph == SOFT_LANDING:
+        if fw.touchdown:
+            transition(fw, t, IDLE, R_TOUCHDOWN)
+        elif t >= fw.landing_deadline:
+            transition(fw, t, IDLE, R_LANDING_TIMEOUT)
+    elif ph == EMERGENCY_HOVER and t - fw.phase_t0 >= fp.hover_time:
         h = max(fw.z_meas, 0.0)
         fw.landing_time = math.sqrt(2.0 * h / fp.crash_accel)
         transition(fw, t, CRASH_LANDING, R_HOVER_ELAPSED)
@@ -82,6 +98,8 @@ def _enter_emergency(fw, fp, t: float, cause: int) -> None:
         transition(fw, t, MOTORS_OFF, bad)
         return
     fw.psi_hold = fw.psi_hat
+    fw.z_ref = fw.pos_hat[2]  # the aided hover holds the height it was caught at
+    fw.sf_int = 0.0
     transition(fw, t, EMERGENCY_HOVER, cause)
 
 

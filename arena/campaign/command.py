@@ -178,13 +178,13 @@ def _write_outputs(out, result, rows: list[dict], summary: dict) -> tuple[str, f
     from arena.campaign import compare, fig5, metrics
 
     table = compare.markdown(summary)
-    with atomic_set(out, OUTPUTS) as new:
+    with atomic_set(out, (*OUTPUTS[:-1], *fig5.names(result))) as new:
         metrics.write_trials_csv(new / "trials.csv", rows)
         metrics.write_summary_json(new / "summary.json", summary)
         with atomic_write(new / "comparison.md") as f:
             f.write(table)
         t_fig = time.perf_counter()
-        fig5.write(new / "fig5.png", result, rows)
+        fig5.write_all(new, result, rows)
         t_end = time.perf_counter()
     return table, t_fig, t_end
 

@@ -137,4 +137,55 @@ def markdown(summary: dict[str, Any]) -> str:
             f"| {e['name']} | {_mean_std(e, 'final_vx_sign')} "
             f"| {_mean_std(e, 'climb_in_hover', 3)} | {_mean_std(e, 'max_drift')} | {gap} |"
         )
+    return "\n".join(lines) + "\n" + profiles_markdown(summary)
+
+
+PROFILE_ROWS = (
+    ("speed_after_hover", "speed after the 2 s hover (m/s)", 2),
+    ("climb_in_hover", "height change in the hover (m)", 3),
+    ("impact_speed", "touchdown speed (m/s)", 2),
+    ("time_to_floor", "time to the floor (s)", 2),
+    ("max_drift", "max drift (m)", 2),
+)
+
+
+def profiles_markdown(summary: dict[str, Any]) -> str:
+    """Paper / our paper firmware / our aided firmware, per case: the tables a run with several
+    firmware profiles adds to comparison.md ("" when it has one)."""
+    names = summary.get("profiles") or []
+    if not names:
+        return ""
+    lines = [
+        "",
+        "## Firmware profiles: paper / our paper firmware / our aided firmware",
+        "",
+        "The same trials (same seeds, same vehicles, same error model) flown with each profile; "
+        "*ideal*: the paper's ideal vehicle under the paper firmware. "
+        f"Soft: touchdowns at most {1.0:g} m/s.",
+        "",
+    ]
+    cols = " | ".join(f"our {p} firmware" for p in names)
+    for key, title, digits in PROFILE_ROWS:
+        lines += [f"### {title}", "", f"| case | paper | {cols} | ideal |", "|---|---:|"]
+        lines[-1] += "---:|" * (len(names) + 1)
+        for e in summary["cases"]:
+            paper = (e.get("paper") or {}).get(key)
+            per = " | ".join(_mean_std(e["profiles"][p], key, digits) for p in names)
+            ideal = _mean_std(e.get("ideal"), key, digits)
+            lines.append(f"| {e['name']} | {_num(paper, 1)} | {per} | {ideal} |")
+        lines.append("")
+    lines += [
+        "### Outcomes",
+        "",
+        f"| case | {' | '.join(f'our {p} firmware' for p in names)} "
+        f"| soft touchdowns ({' / '.join(names)}) |",
+        "|---|" + "---|" * (len(names) + 1),
+    ]
+    for e in summary["cases"]:
+        per = " | ".join(_outcomes(e["profiles"][p]) for p in names)
+        soft = " / ".join(
+            f"{e['profiles'][p].get('touchdown_at_most_1', 0)} of {e['profiles'][p]['count']}"
+            for p in names
+        )
+        lines.append(f"| {e['name']} | {per} | {soft} |")
     return "\n".join(lines) + "\n"

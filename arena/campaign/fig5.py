@@ -22,8 +22,15 @@ from arena.atomic import atomic_path
 from arena.campaign.runner import Result
 from vehicle.phases import PHASES
 
-PHASE_COLORS = ("tab:blue", "tab:red", "tab:green", "0.6", "black")
-PHASE_LABELS = ("external (offboard)", "emergency hover", "crash landing", "idle", "motors off")
+PHASE_COLORS = ("tab:blue", "tab:red", "tab:green", "0.6", "black", "tab:cyan")
+PHASE_LABELS = (
+    "external (offboard)",
+    "emergency hover",
+    "crash landing",
+    "idle",
+    "motors off",
+    "soft landing",
+)
 _F = {name: i for i, name in enumerate(sim.REC_FIELDS)}
 _RGBA = to_rgba_array(PHASE_COLORS)
 assert len(PHASES) == len(PHASE_COLORS)
@@ -59,7 +66,8 @@ def _typical(rows: list[dict], idx: list[int]) -> int:
     return vals[(len(vals) - 1) // 2][1]
 
 
-def draw(r: Result, rows: list[dict]) -> Figure:
+def draw(r: Result, rows: list[dict], profile: str = "paper") -> Figure:
+    """The trajectories of the campaign's model trials flown with ``profile``."""
     c = r.campaign
     ncase = len(c.case)
     width = 3.3 * ncase + 0.9
@@ -73,7 +81,11 @@ def draw(r: Result, rows: list[dict]) -> Figure:
         },
     )  # fmt: skip
     for ci, case in enumerate(c.case):
-        idx = [t.index for t in r.trials if t.case_index == ci and t.variant == "model"]
+        idx = [
+            t.index
+            for t in r.trials
+            if t.case_index == ci and t.variant == "model" and t.profile == profile
+        ]
         ax = axes[0, ci]
         paths = []
         for i in idx:
@@ -125,12 +137,33 @@ def draw(r: Result, rows: list[dict]) -> Figure:
         fontsize=8,
         frameon=False,
     )
-    fig.suptitle(f"{c.name}: trajectories under the emergency controller (cf. paper Fig. 5)")
+    which = "" if profile == "paper" and len(profiles_of(r)) == 1 else f", {profile} firmware"
+    fig.suptitle(f"{c.name}: trajectories under the emergency controller{which} (cf. paper Fig. 5)")
     return fig
 
 
-def write(path, r: Result, rows: list[dict], dpi: int = 100) -> None:
+def profiles_of(r: Result) -> list[str]:
+    """The profiles the run flew, in order."""
+    return list(dict.fromkeys(t.profile for t in r.trials))
+
+
+def names(r: Result) -> list[str]:
+    """The figure files of a run: fig5.png for its first profile, fig5_<profile>.png for the
+    others."""
+    ps = profiles_of(r)
+    return ["fig5.png"] + [f"fig5_{p}.png" for p in ps[1:]]
+
+
+def write_all(directory, r: Result, rows: list[dict], dpi: int = 100) -> None:
+    """Every figure of :func:`names` into ``directory``."""
+    from pathlib import Path
+
+    for name, profile in zip(names(r), profiles_of(r), strict=True):
+        write(Path(directory) / name, r, rows, dpi, profile)
+
+
+def write(path, r: Result, rows: list[dict], dpi: int = 100, profile: str = "paper") -> None:
     """Draw and save atomically (savefig to a temporary path, then os.replace)."""
-    fig = draw(r, rows)
+    fig = draw(r, rows, profile)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi, metadata={"Software": None})

@@ -29,9 +29,12 @@ from vehicle.phases import (
     R_CAUSE_CLEARED,
     R_HOVER_ELAPSED,
     R_LANDING_ELAPSED,
+    R_LANDING_TIMEOUT,
     REASONS,
+    SOFT_LANDING,
 )
 
+SOFT_TOUCHDOWN = 1.0  # m/s: a touchdown at most this fast is soft (the aided profile's target)
 LANDING_TOLERANCE = 0.1  # s: a touchdown this close to the planned end of the landing is on time
 
 OUTCOMES = {
@@ -111,10 +114,27 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("gamma_3", "", "same, rotor 3 (-x)"),
     ("gamma_4", "", "same, rotor 4 (-y)"),
 )
+# with a profile other than the paper's in the run, trials.csv gains these (a paper-only run's
+# file stays as it was, byte for byte)
+AIDED_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("profile", "", "firmware profile the trial was flown with: paper, aided"),
+    ("time_soft_landing", "s", "time in the aided profile's soft landing"),
+    (
+        "landing_timeout",
+        "",
+        "1 if the soft landing ended by its timeout instead of a detected touchdown",
+    ),
+)
 NAMES = tuple(c[0] for c in COLUMNS)
-TEXT_COLUMNS = ("case", "variant", "outcome", "gate_reason")
+AIDED_NAMES = NAMES[:2] + ("profile",) + NAMES[2:] + ("time_soft_landing", "landing_timeout")
+TEXT_COLUMNS = ("case", "variant", "profile", "outcome", "gate_reason")
 ID_COLUMNS = ("seed", "trial")
 STAT_COLUMNS = tuple(n for n in NAMES if n not in TEXT_COLUMNS + ID_COLUMNS)
+
+
+def names_of(rows: list[dict[str, Any]]) -> tuple[str, ...]:
+    """The trials.csv columns of these rows: the paper's set, or with the aided columns."""
+    return AIDED_NAMES if any(r.get("profile", "paper") != "paper" for r in rows) else NAMES
 
 
 def _first(tr, t_from: float, pred) -> tuple[float, int, int, int] | None:
@@ -144,7 +164,7 @@ def _interp(rec: np.ndarray, col: int, t: float) -> float:
 
 
 _T, _X, _Y, _Z, _VX = Rec.t, Rec.x, Rec.y, Rec.z, Rec.vx
-PHASE_NAMES = ("offboard", "emergency_hover", "crash_landing", "idle", "motors_off")
+PHASE_NAMES = ("offboard", "emergency_hover", "crash_landing", "idle", "motors_off", "soft_landing")
 
 
 @dataclass
@@ -227,15 +247,16 @@ def from_batch(r: Result, t: Trial) -> Flown:
 def row(f: Flown) -> dict[str, Any]:
     """The metrics of one trial (a trials.csv row, unformatted), for either backend."""
     t, tr, rec, dt = f.trial, f.transitions, f.rec, f.dt
-    out: dict[str, Any] = dict.fromkeys(NAMES, math.nan)
+    out: dict[str, Any] = dict.fromkeys(AIDED_NAMES, math.nan)
     out.update(
-        case=t.case, variant=t.variant, seed=t.seed, trial=t.trial,
+        case=t.case, variant=t.variant, profile=t.profile, seed=t.seed, trial=t.trial,
         initial_speed=t.initial_speed, gate_reason="", left_arena=int(f.left_arena),
         gyro_bias_p=t.gyro_bias[0], gyro_bias_q=t.gyro_bias[1], gyro_bias_r=t.gyro_bias[2],
         gamma_1=t.gamma[0], gamma_2=t.gamma[1], gamma_3=t.gamma[2], gamma_4=t.gamma[3],
     )  # fmt: skip
     for ph, name in enumerate(PHASE_NAMES):
-        out[f"time_{name}"] = float(f.phase_time[ph])
+        out[f"time_{name}"] = float(f.phase_time[ph]) if ph < len(f.phase_time) else 0.0
+    out["landing_timeout"] = int(any(x[3] == R_LANDING_TIMEOUT for x in tr))
     t_on = f.t_onset
     if math.isnan(t_on):
         out["outcome"] = "net" if f.caught else "no_fault"
@@ -272,6 +293,7 @@ def row(f: Flown) -> dict[str, Any]:
             EMERGENCY_HOVER: "floor_in_hover",
             CRASH_LANDING: "landed",
             IDLE: "landed",
+            SOFT_LANDING: "landed",
             MOTORS_OFF: "ballistic",
             OFFBOARD: "landed_by_ground",
         }[phase]
@@ -302,11 +324,12 @@ def _fmt(name: str, value: Any) -> str:
 
 def write_trials_csv(path, rows: list[dict[str, Any]]) -> None:
     """DIR/trials.csv, atomically."""
+    names = names_of(rows)
     with atomic_write(path, newline="") as f:
         w = csv.writer(f, lineterminator="\n")
-        w.writerow(NAMES)
+        w.writerow(names)
         for row in rows:
-            w.writerow([_fmt(n, row[n]) for n in NAMES])
+            w.writerow([_fmt(n, row[n]) for n in names])
 
 
 def _stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -317,7 +340,10 @@ def _stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "std": {},
         "n": {},
     }
-    for name in STAT_COLUMNS:
+    if names_of(rows) is AIDED_NAMES:
+        imp = [float(r["impact_speed"]) for r in rows]
+        out["touchdown_at_most_1"] = sum(1 for v in imp if v <= SOFT_TOUCHDOWN)
+    for name in (n for n in names_of(rows) if n not in TEXT_COLUMNS + ID_COLUMNS):
         x = np.array([float(r[name]) for r in rows], dtype=float)
         x = x[~np.isnan(x)]
         out["n"][name] = int(len(x))
@@ -346,6 +372,8 @@ def summarize(r: Result, rows: list[dict[str, Any]], source: str = "") -> dict[s
     c = r.campaign
     fw = c.firmware
     cases = []
+    profiles = list(dict.fromkeys(t.profile for t in r.trials))
+    aided = profiles != ["paper"]
     for ci, case in enumerate(c.case):
         mine = [row for row, t in zip(rows, r.trials, strict=True) if t.case_index == ci]
         entry: dict[str, Any] = {
@@ -354,11 +382,17 @@ def summarize(r: Result, rows: list[dict[str, Any]], source: str = "") -> dict[s
             "initial_speed": case.initial_speed,
             "fault": _fault_dict(case),
         }
-        entry.update(_stats([row for row in mine if row["variant"] == "model"]))
+        first = [row for row in mine if row.get("profile", "paper") == profiles[0]]
+        entry.update(_stats([row for row in first if row["variant"] == "model"]))
         ideal = [row for row in mine if row["variant"] == "ideal"]
         if ideal:
             entry["ideal"] = _stats(ideal)
-        theta_trim = analytic.trim_pitch(c.vehicle, case.initial_speed)
+        if aided:
+            entry["profiles"] = {}
+            for p in profiles:
+                theirs = [row for row in mine if row["profile"] == p]
+                entry["profiles"][p] = _stats([r for r in theirs if r["variant"] == "model"])
+        theta_trim = analytic.trim_pitch(c.vehicle_of(case), case.initial_speed)
         entry["analytic"] = analytic.prediction(
             case.initial_speed, fw.zeta, fw.omega_n, fw.hover_time, 0.0
         )
@@ -377,6 +411,7 @@ def summarize(r: Result, rows: list[dict[str, Any]], source: str = "") -> dict[s
         "lead_time": c.lead_time,
         "height": c.height,
         "ideal_too": any(t.variant == "ideal" for t in r.trials),
+        **({"profiles": profiles} if aided else {}),
         "nets": c.nets,
         "outcomes": OUTCOMES,
         "columns": {name: {"unit": unit, "meaning": doc} for name, unit, doc in COLUMNS},

@@ -23,11 +23,12 @@ import numpy as np
 
 from arena import sim
 from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Case
-from arena.missions import LINE
+from arena.missions import CIRCLE, LINE
 from arena.offboard import set_feedforward
 from mocap.model import set_noise
 from vehicle.config import firmware_fields
-from vehicle.errormodel import draw_errors, set_plant
+from vehicle.errormodel import draw_accel_bias, draw_errors, set_plant
+from vehicle.firmware import LEARNT
 
 REC_EVERY = 8  # steps between recorded rows: 800 Hz / 8 = 100 Hz
 CHUNK = 0.25  # s of simulated time per kernel call (one progress-bar tick)
@@ -48,6 +49,8 @@ class Trial:
     initial_speed: float
     gyro_bias: tuple[float, float, float]  # rad/s, true (uncalibrated) bias drawn for this trial
     gamma: tuple[float, float, float, float]  # true thrust factors; the firmware assumes 1
+    profile: str = "paper"  # the firmware profile it is flown with (vehicle.config.PROFILES)
+    accel_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)  # m/s^2, true accelerometer bias
 
 
 @dataclass
@@ -93,11 +96,16 @@ def fault_fields(c: Campaign, case: Case) -> dict[str, float]:
 
 
 def trials_of(c: Campaign, ideal_too: bool = False) -> list[Trial]:
-    """The batch layout: variant-major, then case, then trial."""
+    """The batch layout: profile-major, then variant, then case, then trial. A trial's draws
+    depend on its case and index only, so each profile flies the very same vehicles."""
     out: list[Trial] = []
-    variants = [("model", c.vehicle)] + ([("ideal", IDEAL_VEHICLE)] if ideal_too else [])
-    for variant, v in variants:
+    profiles = c.profiles_of()
+    # the ideal vehicle is the reference of the paper's controller (eq (25)): flown once, with the
+    # paper's firmware (the aided profile's drag observer needs a vehicle with drag)
+    layout = [(p, "model") for p in profiles] + ([("paper", "ideal")] if ideal_too else [])
+    for profile, variant in layout:
         for ci, case in enumerate(c.case):
+            v = c.vehicle_of(case) if variant == "model" else IDEAL_VEHICLE
             for ti in range(c.trials_of(case)):
                 seed = trial_seed(c.seed, ci, ti)
                 bias, gamma = draw_errors(seed, v)
@@ -112,6 +120,8 @@ def trials_of(c: Campaign, ideal_too: bool = False) -> list[Trial]:
                         case.initial_speed,
                         tuple(float(x) for x in bias),
                         tuple(float(x) for x in gamma),
+                        profile,
+                        tuple(float(x) for x in draw_accel_bias(seed, v)),
                     )  # fmt: skip
                 )
     return out
@@ -129,13 +139,14 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
     """A prepared batch (steady flight at each trial's start) and its row layout."""
     trials = trials_of(c, ideal_too)
     b = sim.new_batch(len(trials), seeds=np.array([t.seed for t in trials], dtype=np.int64))
-    vehicles = {"model": c.vehicle, "ideal": IDEAL_VEHICLE}
-    fw_fields, lk = firmware_fields(c.firmware), c.link
+    lk = c.link
     for t in trials:
         i = t.index
-        v = vehicles[t.variant]
         case = c.case[t.case_index]
-        set_plant(b.pp[i], v, t.gyro_bias, t.gamma)  # the live vehicle process fills it alike
+        v = c.vehicle_of(case) if t.variant == "model" else IDEAL_VEHICLE
+        fw_fields = firmware_fields(c.firmware_of(case), t.profile)
+        # the live vehicle process fills it alike
+        set_plant(b.pp[i], v, t.gyro_bias, t.gamma, t.accel_bias)
         set_noise(b.mp[i], v)
         op = b.op[i]
         set_feedforward(op, v)
@@ -150,8 +161,8 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
             link[i]["loss"] = getattr(lk, f"{name}_loss")
         mi = b.mission[i]
         mi["kind"] = LINE
-        mi["p0"] = (c.start_x(case), 0.0, c.height)
-        mi["v"] = (case.initial_speed, 0.0, 0.0)
+        mi["p0"] = (c.start_x(case), 0.0, c.start_z(case))
+        mi["v"] = (case.initial_speed, 0.0, case.initial_climb)
         for key, value in fault_fields(c, case).items():
             b.sim[i][key] = value
     b.pp["nets"] = c.nets
@@ -159,7 +170,46 @@ def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]
         b.gp["arena_half"] = math.inf
         b.gp["arena_height"] = math.inf
     sim.prepare(b)
+    learning_flight(b, c)
     return b, trials
+
+
+LEARNING_FLIGHT = 20.0  # s of flight under motion capture before a trial, for the learner
+LEARNING_CIRCLE = (2.0, 1.5)  # radius (m) and speed (m/s) of that flight
+
+
+def learning_flight(b: sim.Batch, c: Campaign) -> None:
+    """What a learning vehicle knows when its trial starts: the same vehicle (plant, errors,
+    firmware, links) first flies LEARNING_FLIGHT s of circles under motion capture, no fault, and
+    its learner keeps what it identified (vehicle.firmware.LEARNT), as a live vehicle keeps it
+    from its earlier flights. A circle flown at a fixed heading sweeps the body-frame airspeed
+    through +-1.5 m/s on both axes: the drag and the speed terms are excited, not only the
+    biases."""
+    rows = np.flatnonzero(b.fp["learning"])
+    if not len(rows):
+        return
+    lf = sim.new_batch(len(rows), seeds=b.ps["rng"][rows].astype(np.int64) & 0x7FFFFFFF)
+    for name in ("pp", "fp", "mp", "op", "link_cmd", "link_data", "link_mocap"):
+        getattr(lf, name)[:] = getattr(b, name)[rows]
+    r, speed = LEARNING_CIRCLE
+    lf.mission["kind"] = CIRCLE
+    lf.mission["p0"] = np.column_stack(
+        [np.zeros(len(rows)), np.zeros(len(rows)), b.mission["p0"][rows, 2]]
+    )
+    lf.mission["a"][:, 0] = r
+    lf.mission["a"][:, 1] = speed
+    lf.pp["nets"] = False
+    lf.gp["arena_half"] = math.inf
+    lf.gp["arena_height"] = math.inf
+    sim.prepare(lf)
+    # on the circle at its start: at (r, 0), moving along +y
+    lf.ps["pos"][:, 0] += r
+    lf.ps["vel"][:, 1] = speed
+    lf.ob["pos"][:, 0] += r
+    lf.ob["vel"][:, 1] = speed
+    sim.run(lf, LEARNING_FLIGHT)
+    for name in LEARNT:
+        b.fw[name][rows] = lf.fw[name]
 
 
 def simulate(

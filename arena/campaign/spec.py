@@ -17,10 +17,15 @@ a file without [vehicle] flies the paper's ideal vehicle. [firmware] defaults ar
     [vehicle]  ...                   # error model (Vehicle)
     [firmware] ...                   # onboard parameters (Firmware)
     [link]     ...                   # channel delays (Link)
+    profiles = ["paper", "aided"]    # fly every trial with each firmware profile
     [[case]]
     name = "4 m/s"
     initial_speed = 4.0              # m/s along +x
+    initial_climb = 0.0              # m/s upwards
+    height = 1.5                     # m at the fault (default: the campaign's)
     fault = { kind = "mocap_outage", trigger = "x_crosses", at = 0.0 }
+    vehicle = { rotor_drag = 0.3 }   # this case's changes to [vehicle] / [firmware]
+    firmware = { aided = { learning = false } }
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ import msgspec
 
 from channels.args import UsageError
 from channels.faults import SIM_KINDS
-from vehicle.config import IDEAL_VEHICLE, Firmware, Range, Vehicle
+from vehicle.config import IDEAL_VEHICLE, Firmware, Profile, Range, Vehicle
 
 __all__ = ["IDEAL_VEHICLE", "Campaign", "Case", "Fault", "Firmware", "Link", "Vehicle", "decode"]
 
@@ -84,8 +89,13 @@ class Fault(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
 class Case(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     name: Name
     initial_speed: Range(0.0, 50.0)  # m/s along +x
+    initial_climb: Range(-5.0, 5.0) = 0.0  # m/s upwards (a take-off, a descent)
+    height: Range(0.0, ARENA_HEIGHT, lo_open=True) | None = None  # m at the fault; default: the
+    # campaign's. The vehicle starts lead_time of climb below it.
     trials: Trials | None = None  # default: the campaign's
     fault: Fault | None = None  # absent: a fault-free baseline
+    vehicle: dict | None = None  # keys of [vehicle] that this case changes
+    firmware: dict | None = None  # keys of [firmware] (and its [firmware.aided]) it changes
 
 
 class Campaign(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
@@ -98,6 +108,8 @@ class Campaign(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     lead_time: Range(0.0, 60.0) = 0.5  # s
     height: Range(0.0, ARENA_HEIGHT, lo_open=True) = 1.5  # m
     ideal_too: bool = False  # also fly every trial on the ideal vehicle
+    profiles: Annotated[list[Profile], msgspec.Meta(min_length=1, max_length=2)] | None = None
+    # the firmware profiles every trial is flown with (default: [firmware] profile alone)
     # the arena's nets and ceiling catch a vehicle that reaches them (vehicle.plant); false: open
     # space, where crossing them is only recorded (the simulator only: live, the nets are there)
     nets: bool = True
@@ -108,11 +120,44 @@ class Campaign(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
     def trials_of(self, case: Case) -> int:
         return case.trials if case.trials is not None else self.trials
 
+    def profiles_of(self) -> list[str]:
+        """The firmware profiles of the run, in order."""
+        return list(self.profiles) if self.profiles else [self.firmware.profile]
+
+    def vehicle_of(self, case: Case) -> Vehicle:
+        """[vehicle] with the case's changes."""
+        return _merged(self.vehicle, case.vehicle, Vehicle)
+
+    def firmware_of(self, case: Case) -> Firmware:
+        """[firmware] with the case's changes."""
+        return _merged(self.firmware, case.firmware, Firmware)
+
+    def height_of(self, case: Case) -> float:
+        """The height at the fault."""
+        return self.height if case.height is None else case.height
+
+    def start_z(self, case: Case) -> float:
+        """Where the mission starts: lead_time of climb below the height at the fault."""
+        return self.height_of(case) - case.initial_climb * self.lead_time
+
     def start_x(self, case: Case) -> float:
         """Where the line mission starts: lead_time of flight before the trigger line."""
         f = case.fault
         line = f.at if f is not None and f.trigger == "x_crosses" else 0.0
         return line - case.initial_speed * self.lead_time
+
+
+def _deep(base: dict, changes: dict) -> dict:
+    out = dict(base)
+    for k, v in changes.items():
+        out[k] = _deep(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _merged(base, changes: dict | None, typ):
+    if not changes:
+        return base
+    return msgspec.convert(_deep(msgspec.to_builtins(base), changes), typ)
 
 
 def _at(path: str) -> str:
@@ -129,6 +174,21 @@ def check(c: Campaign) -> None:
                 + _at(f"$.case[{i}].name")
             )
         names[case.name] = i
+        for key, typ in (("vehicle", Vehicle), ("firmware", Firmware)):
+            try:
+                _merged(getattr(c, key), getattr(case, key), typ)
+            except msgspec.ValidationError as exc:
+                text = str(exc).replace("`$", f"`$.case[{i}].{key}")
+                raise ValueError(
+                    text if " - at `$" in text else text + _at(f"$.case[{i}].{key}")
+                ) from None
+        z0 = c.start_z(case)
+        if not 0.05 <= z0 <= ARENA_HEIGHT:
+            raise ValueError(
+                f"the vehicle would start at z = {z0:.3g} m (height {c.height_of(case):g} m "
+                f"less {c.lead_time:g} s of climb at {case.initial_climb:g} m/s): it must start "
+                "in the air" + _at(f"$.case[{i}]")
+            )
         x0 = c.start_x(case)
         if abs(x0) > ARENA_HALF:
             raise ValueError(
