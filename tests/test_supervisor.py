@@ -19,6 +19,7 @@ import pytest
 
 from vehicle import firmware
 from vehicle import hummingbird as hb
+from vehicle.config import Firmware, firmware_fields
 from vehicle.phases import (
     CRASH_LANDING,
     EMERGENCY_HOVER,
@@ -33,9 +34,11 @@ from vehicle.phases import (
     R_GATE_UPDATE_AGE,
     R_HOVER_ELAPSED,
     R_LANDING_ELAPSED,
+    R_LANDING_TIMEOUT,
     R_MOCAP_LOST,
     R_NOT_FLYING,
     REASONS,
+    SOFT_LANDING,
 )
 
 DT = hb.DT
@@ -55,6 +58,7 @@ class Seg:
     c: float = hb.G
     upd: bool = True
     state: dict = field(default_factory=dict)
+    accel: tuple = (0.0, 0.0, hb.G)  # the accelerometer of a vehicle held level (aided only)
 
 
 class Driver:
@@ -95,7 +99,7 @@ class Driver:
             args = [st[n] for n in names]
             assert firmware.receive_update(fw, fp, self.upd_seq, *args, False, t)
             self.t_next_upd += UPD_PERIOD
-        firmware.step(fw, fp, np.zeros(3), np.zeros(3), t)
+        firmware.step(fw, fp, np.zeros(3), np.array(s.accel), t)
         self.motors.append((t, int(fw["phase"]), bool(np.all(self.fw["f_cmd"][0] == 0.0))))
         self.k += 1
 
@@ -214,16 +218,54 @@ TABLE = {
 }
 
 
-@pytest.mark.parametrize("name", list(TABLE))
+AIDED = firmware_fields(Firmware(), "aided")
+# the soft landing's deadline from H: twice the expected descent plus the margin
+SOFT = 2.0 * H / AIDED["descent_rate"] + AIDED["landing_margin"]
+
+# the aided profile's rows (the touchdown itself needs a plant: tests/test_aided.py)
+AIDED_TABLE = {
+    "aided: emergency_hover->soft_landing after 2 s, ->idle at its deadline": (
+        [FLY, Seg(2.0 + SOFT + 0.5, cmd=False, upd=False)],
+        [
+            (S(1), OFFBOARD, EMERGENCY_HOVER, R_MOCAP_LOST),
+            (S(1, 2.0), EMERGENCY_HOVER, SOFT_LANDING, R_HOVER_ELAPSED),
+            (S(1, 2.0 + SOFT), SOFT_LANDING, IDLE, R_LANDING_TIMEOUT),
+        ],
+    ),
+    "aided: soft_landing->offboard when the cause clears": (
+        [FLY, Seg(3.0, cmd=False, upd=False), Seg(0.2)],
+        [
+            (S(1), OFFBOARD, EMERGENCY_HOVER, R_MOCAP_LOST),
+            (S(1, 2.0), EMERGENCY_HOVER, SOFT_LANDING, R_HOVER_ELAPSED),
+            (S(2), SOFT_LANDING, OFFBOARD, R_CAUSE_CLEARED),
+        ],
+    ),
+    "aided: the entry gate is the paper's": (
+        [Seg(0.05, state={"vx": 10.0}), Seg(0.2, cmd=False, upd=False)],
+        [(S(1), OFFBOARD, MOTORS_OFF, R_GATE_SPEED)],
+    ),
+    "aided: command timeout -> hover -> soft landing": (
+        [FLY, Seg(2.5, cmd=None)],
+        [
+            (TIMEOUT, OFFBOARD, EMERGENCY_HOVER, R_CMD_TIMEOUT),
+            (None, EMERGENCY_HOVER, SOFT_LANDING, R_HOVER_ELAPSED),
+        ],
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(TABLE) + list(AIDED_TABLE))
 def test_fig4_transition(name):
-    segs, expected = TABLE[name]
-    d = Driver().run(segs)
+    segs, expected = TABLE[name] if name in TABLE else AIDED_TABLE[name]
+    d = Driver(**(AIDED if name in AIDED_TABLE else {})).run(segs)
     log = firmware.transitions(d.fw[0])
     got = [(PHASES[a], PHASES[b], REASONS[r]) for _, a, b, r in log]
     want = [(PHASES[a], PHASES[b], REASONS[r]) for _, a, b, r in expected]
     assert got == want  # exactly these transitions, no others
-    for (t_log, *_), (when, *_) in zip(log, expected, strict=True):
-        if when is TIMEOUT:
+    for j, ((t_log, *_), (when, *_)) in enumerate(zip(log, expected, strict=True)):
+        if when is TIMEOUT and j > 0:  # 2 s after the timeout entry
+            assert t_log - log[j - 1][0] == pytest.approx(2.0, abs=DT + 1e-9)
+        elif when is TIMEOUT:
             # fires at the first step more than cmd_timeout after the last command
             last = max(t for t in d.cmd_times if t < t_log)
             assert t_log - last > 0.05 and t_log - DT - last <= 0.05 + 1e-12
