@@ -148,6 +148,7 @@ def cmd_vehicle(args) -> int:
         if not 0.005 <= args.cmd_timeout <= 2.0:
             raise _usage(f"--cmd-timeout must be in 0.005..2 s, got {args.cmd_timeout}")
         fwp["cmd_timeout"] = args.cmd_timeout
+    fwp.update(_firmware(args.firmware))
     draws = draw_fleet(ids, _model(args.model), _seed(args.seed))
     return vehicle_process.run(
         ids,
@@ -157,6 +158,25 @@ def cmd_vehicle(args) -> int:
         firmware_params=fwp,
         draws=draws,
         credential=credential(args, "vehicle", ids),
+    )
+
+
+def _firmware(profile: str) -> dict:
+    """FIRMWARE_PARAMS fields of a --firmware profile (argparse has checked the name)."""
+    from vehicle.config import Firmware, firmware_fields
+
+    return {k: v for k, v in firmware_fields(Firmware(), profile).items() if k != "cmd_timeout"}
+
+
+def _firmware_option(p) -> None:
+    from vehicle.config import PROFILES
+
+    p.add_argument(
+        "--firmware",
+        choices=PROFILES,
+        default="paper",
+        help="firmware profile: paper (Sec. IV as written, default) or aided (accelerometer, "
+        "drag observer, thrust feedback, soft landing, learning; docs/model.md)",
     )
 
 
@@ -387,8 +407,8 @@ def shown_owner(t) -> str:
 
 def format_status(rows: list[dict]) -> str:
     head = (
-        f"{'id':<10} {'phase':<16} {'reason':<16} {'owner':<12} {'cmd age':>9} {'upd age':>9}"
-        "  position"
+        f"{'id':<10} {'phase':<16} {'reason':<16} {'owner':<12} {'firmware':<9} {'cmd age':>9} "
+        f"{'upd age':>9}  position"
     )
     lines = [head]
     for r in rows:
@@ -398,7 +418,7 @@ def format_status(rows: list[dict]) -> str:
             continue
         lines.append(
             f"{r['id']:<10} {t.phase:<16} {shown_reason(t.reason):<16} {shown_owner(t):<12} "
-            f"{_fmt_age(t.cmd_age):>9} {_fmt_age(t.update_age):>9}  "
+            f"{t.firmware:<9} {_fmt_age(t.cmd_age):>9} {_fmt_age(t.update_age):>9}  "
             f"({t.x:+.2f}, {t.y:+.2f}, {t.z:+.2f})"
         )
     return "\n".join(lines)
@@ -424,6 +444,7 @@ def cmd_status(args) -> int:
                     reason=t.reason,
                     owner=t.owner or None,
                     lease_epoch=t.lease_epoch,
+                    firmware=t.firmware,
                     cmd_age=t.cmd_age,
                     update_age=t.update_age,
                     x=t.x,
@@ -478,6 +499,7 @@ def cmd_up(args) -> int:
         dashboard_port=args.dashboard_port,
         state_dir=None if args.insecure else args.state_dir,
         insecure=args.insecure,
+        firmware=args.firmware,
         restart=not args.no_restart,
     )
 
@@ -551,6 +573,7 @@ def register(sub) -> None:
     )
     p.add_argument("--duration", type=float, default=0.0, help="stop after S s (0: run on)")
     _model_option(p, seed=True)
+    _firmware_option(p)
     _common(p)
     p.set_defaults(func=cmd_vehicle)
 
@@ -679,6 +702,7 @@ def register(sub) -> None:
         help="report a child that dies, do not start it again",
     )
     _model_option(p, seed=True)
+    _firmware_option(p)
     add_access_options(p)
     p.set_defaults(func=cmd_up)
 

@@ -100,6 +100,7 @@ def plan(
     model: list[str] | None = None,
     seed: int = 0,
     insecure: bool = False,
+    firmware: str = "paper",
 ) -> list[Child]:
     """The children of `arena up`, in start order; ``per_process <= 0``: auto_per_process.
 
@@ -128,7 +129,17 @@ def plan(
             Child(
                 f"vehicle {name}",
                 arena_argv(
-                    "vehicle", "--id", vid, "--count", str(k), *models, "--seed", str(seed), *common
+                    "vehicle",
+                    "--id",
+                    vid,
+                    "--count",
+                    str(k),
+                    *models,
+                    "--seed",
+                    str(seed),
+                    "--firmware",
+                    firmware,
+                    *common,
                 ),
             )
         )
@@ -213,6 +224,7 @@ def up(
     state_dir: str | None = None,
     insecure: bool = False,
     restart: bool = True,
+    firmware: str = "paper",
 ) -> int:
     t_start = time.monotonic()
     if port_taken("127.0.0.1", router_port):
@@ -235,6 +247,7 @@ def up(
         model,
         seed,
         insecure,
+        firmware,
     )
     watcher = None
     if not insecure:

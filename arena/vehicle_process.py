@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from arena.learnt import LearntMemory
 from arena.pads import spawn_position
 from channels import fault_board, keys
 from channels import messages as msg
@@ -36,7 +37,7 @@ from channels.link import LinkedPublisher, LinkSet, reset_link, set_link
 from channels.link import warm_up as warm_up_link
 from channels.runtime import Pacer, SignalStop, freeze_gc, realtime, rt_priority, undeclare_quietly
 from vehicle import firmware, host
-from vehicle.config import as_items
+from vehicle.config import PROFILES, as_items
 from vehicle.errormodel import ErrorDraw
 from vehicle.phases import IDLE, PHASES, REASONS
 
@@ -74,6 +75,7 @@ class Hosted:
     tag: int = 0  # messages.lease_tag of the lease's token
     t_granted: float = -math.inf  # when (own clock)
     refused: int = 0  # lease requests refused (another owner is alive)
+    firmware: str = "paper"  # its firmware profile (vehicle.config.PROFILES)
 
 
 def telemetry_schedule(k: int) -> list[list[int]]:
@@ -131,6 +133,7 @@ def telemetry(
         cmd_accept_ms=h.cmd_accept_ms,
         transitions=h.transitions,
         owner=h.owner,
+        firmware=h.firmware,
         lease_epoch=h.epoch,
         lease_tag=h.tag,
         foreign=int(v["foreign"]),
@@ -175,7 +178,9 @@ class VehicleProcess:
         self.alive = np.ones(k, dtype=np.bool_)
         self.alive_all = True
         self.live_idx = list(range(k))  # the hosted vehicles still alive, as a Python list
-        self.hosted = [Hosted(vid, i) for i, vid in enumerate(ids)]
+        profile = PROFILES[int(self.fp["profile"][0])]
+        self.hosted = [Hosted(vid, i, firmware=profile) for i, vid in enumerate(ids)]
+        self.memory = LearntMemory(arena, ids, self.fw, log) if self.fp["learning"][0] else None
         self.steps = 0  # steps done (the command callback reads it for t)
         self.pending: list = []  # (hosted, sent_ns) of commands accepted since the last step
         self.upds = host.UPDATE_ROW.new(UPDATES_PER_STEP)
@@ -449,10 +454,14 @@ def run(
                 vp.leases()
                 if vp.faults.poll():
                     vp.apply_faults(t)
+                if vp.memory is not None:
+                    vp.memory.save()
             if duration and t >= duration:
                 break
     finally:
         stop.restore()
+        if vp.memory is not None:
+            vp.memory.save(force=True)
         vp.close()
         session.close()
         n = max(vp.steps, 1)

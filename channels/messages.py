@@ -229,6 +229,7 @@ class Telemetry(msgspec.Struct, frozen=True, tag="telemetry"):
     lease_epoch: int = 0  # counts the leases granted since power-on
     lease_tag: int = 0  # lease_tag(token) of its lease: its owner knows the lease is its own
     foreign: int = 0  # commands and updates refused: not from the owner's lease
+    firmware: str = "paper"  # the firmware profile it flies: paper, aided (vehicle.config)
 
 
 Message = Command | Lease | StateUpdate | MocapPose | Truth | Telemetry | TruthBatch | MocapBatch

@@ -397,6 +397,7 @@ class Panels:
         else:
             info += (
                 f" · {html.escape(r['phase'])} ({html.escape(r['reason'] or '–')})"
+                f" · firmware {html.escape(tm.firmware if tm is not None else '–')}"
                 f" · speed {st.fmt_num(r['speed'], ' m/s')}"
                 f" · height {st.fmt_num(r['height'], ' m')}"
             )

@@ -201,8 +201,11 @@ def power_on(fw: np.ndarray, ps: np.ndarray, pp: np.ndarray, i: int, t: float) -
     Its gyro bias is cleared until that calibration ends, as at the first power-on. A vehicle
     caught by a net has been taken out of it (vehicle.plant.free)."""
     lease = int(fw["lease"][i])
+    learnt = {name: np.copy(fw[name][i]) for name in firmware.LEARNT}  # its memory stays
     fresh, _ = firmware.new(1)
     fw[i] = fresh[0]
+    for name, value in learnt.items():
+        fw[name][i] = value
     fw["lease"][i] = lease  # the radio keeps its pairing
     fw["cal_t0"][i] = t
     r = ps[i]
