@@ -28,6 +28,10 @@ def paper_figures(c: Campaign, case: Case) -> dict[str, Any] | None:
         or f.duration is not None
         or f.corrupt_theta_deg != 0.0
         or f.corrupt_speed != 0.0
+        or case.initial_climb != 0.0
+        or case.height is not None
+        or case.vehicle
+        or case.firmware
     ):
         return None
     v = float(case.initial_speed)
