@@ -82,7 +82,7 @@ def test_a_trial_measured_from_its_recording_gives_the_simulators_row(name):
                 float(rec[-1, 0]) + 0.01, landing_time=float(fw["landing_time"]),
             )
         )  # fmt: skip
-        assert tuple(b) == metrics.NAMES
+        assert tuple(b) == metrics.AIDED_NAMES  # the paper's columns and the aided ones
         for k in metrics.NAMES:
             if k in metrics.TEXT_COLUMNS or k in metrics.ID_COLUMNS:
                 assert a[k] == b[k], (t.case, k)
