@@ -22,7 +22,7 @@ import numpy as np
 from vehicle import hummingbird as hb
 from vehicle.jit import jit
 from vehicle.records import Field, RecordSpec
-from vehicle.rng import normal, normal_stream
+from vehicle.rng import normal, normal_pair
 
 PLANT_PARAMS = RecordSpec(
     "plant_params",
@@ -86,6 +86,8 @@ PLANT_STATE = RecordSpec(
         Field("rng_has_spare", False, "?"),
         Field("rng_spare", 0.0),
         Field("accel_rng", np.uint64(1), "u8", doc="the accelerometer's own noise stream"),
+        Field("accel_has_spare", False, "?"),
+        Field("accel_spare", 0.0),
     ],
 )
 
@@ -316,11 +318,19 @@ def _sample_accel(s, p, qw, qx, qy, qz, v0x, v0y, v0z, dt: float) -> None:
     s.accel[0] = r00 * sx + r10 * sy + r20 * sz + p.accel_bias[0]
     s.accel[1] = r01 * sx + r11 * sy + r21 * sz + p.accel_bias[1]
     s.accel[2] = r02 * sx + r12 * sy + r22 * sz + p.accel_bias[2]
-    if p.accel_noise > 0.0:
+    if p.accel_noise > 0.0:  # three normals a step: a pair and a half, the other half kept
         sigma = p.accel_noise / math.sqrt(dt)
-        for i in range(3):
-            z, s.accel_rng = normal_stream(s.accel_rng)
-            s.accel[i] += sigma * z
+        if s.accel_has_spare:
+            z0 = s.accel_spare
+            z1, z2, s.accel_rng = normal_pair(s.accel_rng)
+            s.accel_has_spare = False
+        else:
+            z0, z1, s.accel_rng = normal_pair(s.accel_rng)
+            z2, s.accel_spare, s.accel_rng = normal_pair(s.accel_rng)
+            s.accel_has_spare = True
+        s.accel[0] += sigma * z0
+        s.accel[1] += sigma * z1
+        s.accel[2] += sigma * z2
 
 
 @jit

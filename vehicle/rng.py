@@ -57,16 +57,25 @@ def seed_state(seed: int, stream: int) -> np.uint64:
 
 
 @jit
-def normal_stream(state: np.uint64) -> tuple[float, np.uint64]:
-    """A standard normal from a bare 64-bit xorshift64* state (no spare kept): a second stream in
-    one record that leaves the record's main stream (``rng``) untouched."""
+def _xorshift(x: np.uint64) -> np.uint64:
+    x ^= x >> np.uint64(12)
+    x ^= x << np.uint64(25)
+    x ^= x >> np.uint64(27)
+    return x
+
+
+@jit
+def normal_pair(state: np.uint64) -> tuple[float, float, np.uint64]:
+    """Two independent standard normals from a bare 64-bit xorshift64* state, by Marsaglia's
+    polar method (no trigonometry): a second stream in one record that leaves the record's main
+    stream (``rng``) untouched. Returns (z0, z1, new state)."""
     x = state
-    x ^= x >> np.uint64(12)
-    x ^= x << np.uint64(25)
-    x ^= x >> np.uint64(27)
-    u1 = (float((x * _MULT) >> np.uint64(11)) + 1.0) * _INV53
-    x ^= x >> np.uint64(12)
-    x ^= x << np.uint64(25)
-    x ^= x >> np.uint64(27)
-    u2 = (float((x * _MULT) >> np.uint64(11)) + 1.0) * _INV53
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2), x
+    while True:
+        x = _xorshift(x)
+        u = 2.0 * (float((x * _MULT) >> np.uint64(11)) + 0.5) * _INV53 - 1.0
+        x = _xorshift(x)
+        v = 2.0 * (float((x * _MULT) >> np.uint64(11)) + 0.5) * _INV53 - 1.0
+        r = u * u + v * v
+        if 0.0 < r < 1.0:
+            f = math.sqrt(-2.0 * math.log(r) / r)
+            return u * f, v * f, x
