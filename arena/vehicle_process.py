@@ -166,6 +166,7 @@ class VehicleProcess:
         firmware_params: dict | None,
         draws: list[ErrorDraw],
         log=sys.stderr,
+        remember: bool = True,
     ):
         self.session, self.ids, self.arena, self.log = session, ids, arena, log
         k = self.k = len(ids)
@@ -178,9 +179,12 @@ class VehicleProcess:
         self.alive = np.ones(k, dtype=np.bool_)
         self.alive_all = True
         self.live_idx = list(range(k))  # the hosted vehicles still alive, as a Python list
-        profile = PROFILES[int(self.fp["profile"][0])]
-        self.hosted = [Hosted(vid, i, firmware=profile) for i, vid in enumerate(ids)]
-        self.memory = LearntMemory(arena, ids, self.fw, log) if self.fp["learning"][0] else None
+        self.hosted = [
+            Hosted(vid, i, firmware=PROFILES[int(self.fp["profile"][i])])
+            for i, vid in enumerate(ids)
+        ]
+        learning = remember and bool(self.fp["learning"].any())
+        self.memory = LearntMemory(arena, ids, self.fw, log) if learning else None
         self.steps = 0  # steps done (the command callback reads it for t)
         self.pending: list = []  # (hosted, sent_ns) of commands accepted since the last step
         self.upds = host.UPDATE_ROW.new(UPDATES_PER_STEP)
@@ -408,12 +412,15 @@ def run(
     firmware_params: dict | None = None,
     draws: list[ErrorDraw] | None = None,
     credential=None,
+    remember: bool = True,
 ) -> int:
     """Run the hosted vehicles until SIGINT/SIGTERM (or ``duration`` s, if > 0).
 
     ``firmware_params`` overrides FIRMWARE_PARAMS fields (e.g. ``cmd_timeout``) for every vehicle;
     ``draws`` is each vehicle's error model and drawn errors (vehicle.errormodel.draw_fleet, or a
-    live campaign's per-trial draws); None flies the ideal plant.
+    live campaign's per-trial draws); None flies the ideal plant. A field's value may be one per
+    vehicle (a list). ``remember``: an aided vehicle's learner starts from, and keeps, what it
+    learnt in earlier flights of its id (arena.learnt).
     """
     warm_up()
     draws = draws or [ErrorDraw() for _ in ids]
@@ -430,7 +437,7 @@ def run(
             flush=True,
         )
         return 2
-    vp = VehicleProcess(session, ids, arena, firmware_params, draws, log)
+    vp = VehicleProcess(session, ids, arena, firmware_params, draws, log, remember)
     stop = SignalStop()
     freeze_gc()  # a full collection would outlast the command timeout
     sched = realtime(priority)

@@ -4,10 +4,16 @@ in the state directory for the vehicles' next flight."""
 
 from __future__ import annotations
 
+import csv
 import json
+import os
 import subprocess
 
+import pytest
 from live_helpers import ROOT, ArenaUp, wait_for
+
+from arena.launcher import ARENA
+from channels import credentials
 
 
 def _status(up: ArenaUp) -> dict:
@@ -23,6 +29,7 @@ def _status(up: ArenaUp) -> dict:
     return {d["id"]: d for d in json.loads(out.stdout)}
 
 
+@pytest.mark.live
 def test_aided_fleet_lands_softly_and_remembers(tmp_path):
     up = ArenaUp(2, "--firmware", "aided", "--mission", "hover", "--no-dashboard", state=tmp_path)
     try:
@@ -48,3 +55,44 @@ def test_aided_fleet_lands_softly_and_remembers(tmp_path):
     assert up.proc.returncode == 130 or up.proc.returncode == 0, "".join(up.lines[-20:])
     kept = json.loads((tmp_path / "learnt" / "fma" / "v02.json").read_text())
     assert kept["n_learnt"] > 20 and kept["kd_hat"] > 0.0
+
+
+LIVE_BOTH = """
+name = "live_aided"
+seed = 3
+trials = 1
+duration = 7.0
+lead_time = 0.5
+height = 1.0
+profiles = ["paper", "aided"]
+
+[vehicle]
+rotor_drag = 0.4467
+gyro_noise = 0.0008727
+accel_noise = 0.003924
+accel_bias_sigma = 0.02
+
+[[case]]
+name = "hover"
+initial_speed = 0.0
+fault = { kind = "mocap_outage", trigger = "x_crosses", at = 0.0 }
+"""
+
+
+@pytest.mark.live
+def test_a_live_campaign_flies_each_profile_and_the_aided_one_lands_softly(tmp_path):
+    f = tmp_path / "both.toml"
+    f.write_text(LIVE_BOTH)
+    out = tmp_path / "live"
+    argv = [*ARENA, "campaign", "run", str(f), "--out", str(out), "--backend", "zenoh", "--quiet"]
+    env = {**os.environ, credentials.STATE_ENV: str(tmp_path / "state")}
+    done = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    with open(out / "trials.csv", newline="") as fh:
+        rows = {r["profile"]: r for r in csv.DictReader(fh)}
+    assert set(rows) == {"paper", "aided"}
+    aided, paper = rows["aided"], rows["paper"]
+    assert aided["outcome"] == "landed" and float(aided["impact_speed"]) <= 1.0
+    assert float(aided["time_soft_landing"]) > 1.0 and aided["landing_timeout"] == "0"
+    assert float(paper["time_crash_landing"]) > 0.5  # the paper's timed fall, as written
+    assert (out / "fig5_aided.png").stat().st_size > 0

@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from arena.campaign.runner import Trial, fault_fields
+from arena.campaign.runner import LEARNING_FLIGHT, Trial, fault_fields
 from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Vehicle
 from channels.args import UsageError
 from vehicle.config import firmware_fields
@@ -107,8 +107,8 @@ def plan_flights(
 
 
 def trial_vehicle(c: Campaign, t: Trial) -> Vehicle:
-    """The error model trial t flies: the campaign's [vehicle], or the ideal one (runner.build)."""
-    return c.vehicle if t.variant == "model" else IDEAL_VEHICLE
+    """The error model trial t flies: its case's [vehicle], or the ideal one (runner.build)."""
+    return c.vehicle_of(c.case[t.case_index]) if t.variant == "model" else IDEAL_VEHICLE
 
 
 def mocap_noise(c: Campaign) -> tuple[float, float]:
@@ -116,10 +116,12 @@ def mocap_noise(c: Campaign) -> tuple[float, float]:
     return c.vehicle.mocap_pos_noise, c.vehicle.mocap_att_noise_deg
 
 
-def firmware_params(c: Campaign) -> dict[str, float]:
-    """The campaign's [firmware] as FIRMWARE_PARAMS overrides (as arena.campaign.runner.build)."""
+def firmware_params(c: Campaign, t: Trial | None = None) -> dict[str, float]:
+    """Trial t's [firmware] (its case's, with its profile) as FIRMWARE_PARAMS overrides (as
+    arena.campaign.runner.build); without a trial, the campaign's own."""
+    fw = c.firmware if t is None else c.firmware_of(c.case[t.case_index])
     return {
-        **firmware_fields(c.firmware),
+        **firmware_fields(fw, None if t is None else t.profile),
         # the simulator's trials never hold a still hover long enough to recalibrate the gyros
         # (Sec. V-B); the live line-up does, and a calibration over the settling (or the run-up)
         # leaves a bias estimate that tilts the emergency hover
@@ -137,7 +139,27 @@ def check_campaign(c: Campaign) -> list[str]:
                 "cannot be applied to a live vehicle (no API writes its onboard estimate); "
                 "use --backend sim"
             )
+    for i, case in enumerate(c.case):
+        if case.initial_climb != 0.0 or case.height is not None:
+            raise UsageError(
+                f"case {case.name!r} ($.case[{i}]): initial_climb and a case height are the "
+                "simulator's (the live line-up flies level at the campaign height); use "
+                "--backend sim"
+            )
+        v = case.vehicle or {}
+        if "mocap_pos_noise" in v or "mocap_att_noise_deg" in v:
+            raise UsageError(
+                f"case {case.name!r} ($.case[{i}].vehicle): one live mocap service measures every "
+                "trial: a case cannot change its noise; use --backend sim"
+            )
     notes = []
+    if any(p != "paper" for p in c.profiles_of()) and any(
+        c.firmware_of(k).aided.learning for k in c.case
+    ):
+        notes.append(
+            "aided vehicles learn in their own take-off and run-up only (the simulator gives "
+            f"them {LEARNING_FLIGHT:g} s of circles first), and keep nothing between flights"
+        )
     if not c.nets:
         notes.append(
             "nets = false (open space) is the simulator's: the live arena has its nets, and they "

@@ -17,6 +17,7 @@ import numpy as np
 
 from arena.campaign.live.plan import Flight, firmware_params, trial_vehicle
 from arena.campaign.spec import Campaign
+from vehicle import firmware
 from vehicle.config import Vehicle, to_builtins
 from vehicle.errormodel import ErrorDraw
 
@@ -30,18 +31,27 @@ def write_spec(
         "connect": connect,
         "arena": arena,
         "insecure": insecure,
-        "firmware_params": firmware_params(c),
+        # per vehicle: each lane's trial flies its own case's [firmware] and profile
+        "firmware_params": _per_vehicle([firmware_params(c, lane.trial) for lane in flight.lanes]),
         "draws": [
             {
                 "model": to_builtins(trial_vehicle(c, lane.trial)),
                 "gyro_bias": list(lane.trial.gyro_bias),
                 "gamma": list(lane.trial.gamma),
+                "accel_bias": list(lane.trial.accel_bias),
             }
             for lane in flight.lanes
         ],
     }
     path.write_text(json.dumps(spec))
     return path
+
+
+def _per_vehicle(params: list[dict]) -> dict[str, list]:
+    """One list per FIRMWARE_PARAMS field, a value per hosted vehicle (vehicle.firmware.new)."""
+    names = sorted({k for p in params for k in p})
+    defaults = firmware.FIRMWARE_PARAMS.fields
+    return {k: [p.get(k, defaults[k].default) for p in params] for k in names}
 
 
 def argv(path: Path) -> list[str]:
@@ -56,7 +66,10 @@ def main(path: str) -> int:
     cred = None if a["insecure"] else credentials.load().for_role("campaign", a["arena"])
     draws = [
         ErrorDraw(
-            msgspec.convert(d["model"], Vehicle), np.array(d["gyro_bias"]), np.array(d["gamma"])
+            msgspec.convert(d["model"], Vehicle),
+            np.array(d["gyro_bias"]),
+            np.array(d["gamma"]),
+            np.array(d["accel_bias"]),
         )
         for d in a["draws"]
     ]
@@ -67,6 +80,7 @@ def main(path: str) -> int:
         firmware_params=a["firmware_params"],
         draws=draws,
         credential=cred,
+        remember=False,  # a campaign's vehicle starts each flight with what the trial gives it
     )
 
 
