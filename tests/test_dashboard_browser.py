@@ -276,6 +276,7 @@ def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
                 page.get_by_role("option", name="v02", exact=True).click()
                 wait_dom(page, '#arena-vehicle-info[data-selected="v02"]', "v02 selected")
                 mark("selected v02 from the list")
+                wait_text(page, "arena-vehicle-info", "firmware paper")  # its profile
 
                 # 2. kill v02: its token goes, and the page says it is lost
                 click(page, "v02", "Kill")

@@ -63,6 +63,7 @@ def test_phase_colors_are_the_issue_palette():
     r, g, b = st.phase_color("crash_landing")
     assert g > r and g > b
     assert st.phase_color("motors_off") == (10, 10, 10)
+    assert st.phase_color_name("soft_landing") == "teal"  # the aided profile's landing
     assert set(st.PHASE_COLORS) == set(st.PHASES)
     assert st.phase_color("nonsense") == st.UNKNOWN_COLOR
 
