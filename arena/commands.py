@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 
@@ -425,6 +426,51 @@ def format_status(rows: list[dict]) -> str:
 
 
 @_reports_router
+def cmd_record(args) -> int:
+    import time
+
+    from arena import recorder
+
+    ids = None
+    if args.vehicles:
+        ids = [vehicle_id(v.strip()) for v in args.vehicles.split(",") if v.strip()]
+    arena = _arena_name(args.arena)
+    out = args.out or time.strftime(f"arena-{arena}-%Y%m%d-%H%M%S.mcap", time.gmtime())
+    if not out.endswith(".mcap"):
+        raise _usage(f"--out {out}: a recording is a .mcap file")
+    if args.duration < 0:
+        raise _usage(f"--duration must be >= 0, got {args.duration}")
+    cred = credential(args, "recorder")
+    return recorder.run(
+        _endpoints(args.connect, "connect"), arena, out, ids, args.duration, credential=cred
+    )
+
+
+@_reports_router
+def cmd_replay(args) -> int:
+    import math
+
+    from arena import replay
+
+    if not 0.01 <= args.rate <= 100.0:
+        raise _usage(f"--rate must be in 0.01..100, got {args.rate}")
+    t_to = math.inf if args.to is None else args.to
+    if not 0.0 <= args.from_ < t_to:
+        raise _usage(f"--from {args.from_:g} must be >= 0 and before --to")
+    if args.trial is not None and args.trial < 0:
+        raise _usage(f"--trial must be >= 0, got {args.trial}")
+    _, f = replay.open_recording(args.file)  # a bad file: one line, before any session
+    f.close()
+    if args.arena is not None and not args.arena.startswith(replay.PREFIX):
+        raise _usage(f"--arena {args.arena}: a replay's arena must start with {replay.PREFIX!r}")
+    cred = credential(argparse.Namespace(**{**vars(args), "arena": replay.PREFIX}), "replay")
+    return replay.run(
+        args.file, _endpoints(args.connect, "connect"), args.arena, args.rate, args.loop,
+        args.from_, t_to, args.trial, credential=cred,
+    )  # fmt: skip
+
+
+@_reports_router
 def cmd_status(args) -> int:
     s = _tool_session(args, "observer")
     try:
@@ -478,6 +524,11 @@ def cmd_up(args) -> int:
         raise _usage(f"--speed must be in 0..5 m/s, got {args.speed}")
     if args.per_process < 0:
         raise _usage(f"--per-process must be >= 0, got {args.per_process}")
+    if args.record is not None:
+        try:
+            os.makedirs(args.record, exist_ok=True)
+        except OSError as exc:
+            raise _usage(f"--record {args.record}: cannot make it: {exc.strerror or exc}") from None
     from channels.runtime import rt_priority
 
     try:
@@ -500,6 +551,7 @@ def cmd_up(args) -> int:
         state_dir=None if args.insecure else args.state_dir,
         insecure=args.insecure,
         firmware=args.firmware,
+        record=args.record,
         restart=not args.no_restart,
     )
 
@@ -653,6 +705,38 @@ def register(sub) -> None:
     _common(p)
     p.set_defaults(func=cmd_inject)
 
+    p = sub.add_parser(
+        "record", help="record the arena into an MCAP file until Ctrl-C (opens in Foxglove)"
+    )
+    p.add_argument("--out", metavar="FILE.mcap", default=None,
+                   help="the recording (default arena-<arena>-<UTC time>.mcap here)")  # fmt: skip
+    p.add_argument("--vehicles", metavar="v01,v02", default=None, help="only these vehicles")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after S s (0: Ctrl-C)")
+    _common(p)
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser(
+        "replay", help="republish a recording onto a private arena (replay-<name>), in time"
+    )
+    p.add_argument("file", metavar="FILE.mcap")
+    p.add_argument("--rate", type=float, default=1.0, help="speed, x real time (default 1)")
+    p.add_argument("--loop", action="store_true", help="start again at the end")
+    p.add_argument("--from", dest="from_", type=float, default=0.0, metavar="T",
+                   help="start T s into the recording")  # fmt: skip
+    p.add_argument("--to", type=float, default=None, metavar="T", help="stop T s into it")
+    p.add_argument("--trial", type=int, default=None, metavar="N",
+                   help="a campaign recording's trial N (its row in trials.csv)")  # fmt: skip
+    p.add_argument(
+        "--connect",
+        default=default_connect(),
+        metavar="ENDPOINT",
+        help=f"router endpoint (default ${CONNECT_ENV}, else {DEFAULT_ENDPOINT})",
+    )
+    p.add_argument("--arena", default=None,
+                   help="the replay arena (default replay-<recorded arena>)")  # fmt: skip
+    add_access_options(p)
+    p.set_defaults(func=cmd_replay)
+
     p = sub.add_parser("status", help="table of live vehicles (liveliness + telemetry)")
     p.add_argument("--json", action="store_true")
     _common(p)
@@ -703,6 +787,12 @@ def register(sub) -> None:
     )
     _model_option(p, seed=True)
     _firmware_option(p)
+    p.add_argument(
+        "--record",
+        metavar="DIR",
+        default=None,
+        help="run `arena record` beside the fleet, into DIR/arena-<arena>-<UTC time>.mcap",
+    )
     add_access_options(p)
     p.set_defaults(func=cmd_up)
 

@@ -101,6 +101,7 @@ def plan(
     seed: int = 0,
     insecure: bool = False,
     firmware: str = "paper",
+    record: str | None = None,
 ) -> list[Child]:
     """The children of `arena up`, in start order; ``per_process <= 0``: auto_per_process.
 
@@ -148,6 +149,10 @@ def plan(
         kids.append(
             Child("dashboard", arena_argv("dashboard", "--port", str(dashboard_port), *common))
         )
+    if record is not None:
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+        out = os.path.join(record, f"arena-{arena}-{stamp}.mcap")
+        kids.append(Child("recorder", arena_argv("record", "--out", out, *common)))
     return kids
 
 
@@ -225,6 +230,7 @@ def up(
     insecure: bool = False,
     restart: bool = True,
     firmware: str = "paper",
+    record: str | None = None,
 ) -> int:
     t_start = time.monotonic()
     if port_taken("127.0.0.1", router_port):
@@ -248,6 +254,7 @@ def up(
         seed,
         insecure,
         firmware,
+        record,
     )
     watcher = None
     if not insecure:

@@ -58,6 +58,8 @@ class Rec(enum.IntEnum):
     phi = 15
     theta_hat = 16
     phi_hat = 17
+    psi = 18
+    psi_hat = 19
 
 
 REC_FIELDS = tuple(c.name for c in Rec)
@@ -475,6 +477,9 @@ def _record(r, ps, fw, t: float) -> None:
     r[Rec.vx_hat] = c * fw.v_hat[0] - s * fw.v_hat[1]
     r[Rec.vy_hat] = s * fw.v_hat[0] + c * fw.v_hat[1]
     r[Rec.vz_hat] = fw.v_hat[2]
-    _, r[Rec.theta], r[Rec.phi] = quat_to_euler(ps.quat[0], ps.quat[1], ps.quat[2], ps.quat[3])
+    r[Rec.psi], r[Rec.theta], r[Rec.phi] = quat_to_euler(
+        ps.quat[0], ps.quat[1], ps.quat[2], ps.quat[3]
+    )
     r[Rec.theta_hat] = fw.theta_hat
     r[Rec.phi_hat] = fw.phi_hat
+    r[Rec.psi_hat] = fw.psi_hat

@@ -12,6 +12,8 @@ what its keys need (docs/architecture.md, principle 7). What a role may do is a 
 - ground: receive poses and telemetry, publish commands, updates and leases, serve the faults;
 - observer: read telemetry, truth and poses;
 - operator: what an observer may, and inject faults;
+- recorder: what an observer may, and the commands and updates (never the leases);
+- replay: anything inside the replay arenas (``arena/replay-$*/**``), nothing outside;
 - campaign: anything inside the campaign arenas (``arena/campaign-$*/**``), nothing outside;
 - router: another host's router, which carries every message of its processes.
 """
@@ -21,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from channels import keys
-from channels.credentials import CAMPAIGN_PREFIX, Credential, Store
+from channels.credentials import CAMPAIGN_PREFIX, REPLAY_PREFIX, Credential, Store
 
 W = keys.WILD
 A = "any-arena"  # a placeholder arena the builders accept, widened to every arena below
@@ -107,6 +109,8 @@ def permissions(c: Credential) -> list[Allow]:
     """What the user ``c`` may do."""
     if c.role == "campaign":
         return [Allow(EVERYTHING, BOTH, (f"{keys.ROOT}/{CAMPAIGN_PREFIX}$*/**",))]
+    if c.role == "replay":
+        return [Allow(EVERYTHING, BOTH, (f"{keys.ROOT}/{REPLAY_PREFIX}$*/**",))]
     if c.role == "router":
         return [Allow(EVERYTHING, BOTH, (f"{keys.ROOT}/**",))]
     # the campaign arenas are the campaigns' own: no other role reaches into them
@@ -127,6 +131,9 @@ def permissions(c: Credential) -> list[Allow]:
         out += publish(keys.cmd(A, W), keys.update(A, W), keys.lease(A, W))
         out += token(keys.alive(A, "offboard", W))
         out += serve(keys.faults(A))
+    elif c.role == "recorder":
+        out += _observe()
+        out += subscribe(keys.cmd(A, W), keys.update(A, W))
     elif c.role in ("observer", "operator"):
         out += _observe()
         if c.role == "operator":

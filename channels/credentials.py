@@ -28,15 +28,20 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-ROLES = ("vehicle", "mocap", "ground", "operator", "observer", "campaign", "router")
+ROLES = (
+    "vehicle", "mocap", "ground", "operator", "observer", "campaign", "router", "recorder",
+    "replay",
+)  # fmt: skip
 """vehicle: a vehicle host; mocap: the motion-capture service; ground: a ground station;
 operator: the dashboard and `arena inject` (faults); observer: read-only (`arena status`);
 campaign: a live campaign's own processes, in its private arena; router: another host's router
-linking to this one (a multi-host arena)."""
+linking to this one (a multi-host arena); recorder: `arena record`, which reads every key but the
+leases; replay: `arena replay`, confined to the replay arenas (``replay-<name>``)."""
 
 STATE_ENV = "ARENA_STATE_DIR"
 SINGLE_IDS = 32  # v01..v32 (the spawn pads) each have a single-vehicle user
 CAMPAIGN_PREFIX = "campaign-"
+REPLAY_PREFIX = "replay-"
 _USER = re.compile(r"^[A-Za-z0-9_\-]{1,80}$")
 
 

@@ -66,6 +66,12 @@ def register(sub) -> None:
         action="store_true",
         help="also fly every trial on the paper's ideal vehicle (as ideal_too = true)",
     )
+    r.add_argument(
+        "--record",
+        action="store_true",
+        help="also write DIR/trials.mcap: every trial's truth, onboard estimate, pose (200 Hz) "
+        "and phase changes, openable in Foxglove (the simulator backend)",
+    )
     r.add_argument("--quiet", action="store_true", help="no progress bar, no table")
     add_access_options(r)
     r.set_defaults(func=run_command)
@@ -133,6 +139,11 @@ def run_command(args) -> int:
     t_start = time.perf_counter()
     connect = _connect(args)
     c = spec.load(args.file)
+    if args.backend == "zenoh" and getattr(args, "record", False):
+        raise UsageError(
+            "--record is the simulator backend's; record a live campaign's arena with "
+            "`arena record --arena <its arena>`"
+        )
     if args.backend == "zenoh":
         return _run_live(args, c, connect, t_start)
     if args.seed is not None:
@@ -149,7 +160,7 @@ def run_command(args) -> int:
         n = sum(c.trials_of(k) for k in c.case) * (2 if ideal_too else 1)
         bar = ProgressBar(f"{c.name}: {n} trials", c.duration)
     try:
-        result = runner.run(c, ideal_too, bar)
+        result = runner.run(c, ideal_too, bar, record=bool(getattr(args, "record", False)))
     finally:
         if bar is not None:
             bar.close()
@@ -178,7 +189,15 @@ def _write_outputs(out, result, rows: list[dict], summary: dict) -> tuple[str, f
     from arena.campaign import compare, fig5, metrics
 
     table = compare.markdown(summary)
-    with atomic_set(out, (*OUTPUTS[:-1], *fig5.names(result))) as new:
+    recorded = getattr(result, "flight", None) is not None
+    names = (*OUTPUTS[:-1], *fig5.names(result), *(("trials.mcap",) if recorded else ()))
+    with atomic_set(out, names) as new:
+        if recorded:
+            from arena.campaign import recording
+
+            where = recording.write(new / "trials.mcap", result)
+            for row, t in zip(rows, result.trials, strict=True):
+                row["recording"] = where[t.index]
         metrics.write_trials_csv(new / "trials.csv", rows)
         metrics.write_summary_json(new / "summary.json", summary)
         with atomic_write(new / "comparison.md") as f:

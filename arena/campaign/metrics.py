@@ -127,14 +127,16 @@ AIDED_COLUMNS: tuple[tuple[str, str, str], ...] = (
 )
 NAMES = tuple(c[0] for c in COLUMNS)
 AIDED_NAMES = NAMES[:2] + ("profile",) + NAMES[2:] + ("time_soft_landing", "landing_timeout")
-TEXT_COLUMNS = ("case", "variant", "profile", "outcome", "gate_reason")
+TEXT_COLUMNS = ("case", "variant", "profile", "outcome", "gate_reason", "recording")
 ID_COLUMNS = ("seed", "trial")
 STAT_COLUMNS = tuple(n for n in NAMES if n not in TEXT_COLUMNS + ID_COLUMNS)
 
 
 def names_of(rows: list[dict[str, Any]]) -> tuple[str, ...]:
-    """The trials.csv columns of these rows: the paper's set, or with the aided columns."""
-    return AIDED_NAMES if any(r.get("profile", "paper") != "paper" for r in rows) else NAMES
+    """The trials.csv columns of these rows: the paper's set, or with the aided columns; and,
+    for a recorded run (--record), ``recording``: the trial's topic prefix in trials.mcap."""
+    names = AIDED_NAMES if any(r.get("profile", "paper") != "paper" for r in rows) else NAMES
+    return (*names, "recording") if rows and "recording" in rows[0] else names
 
 
 def _first(tr, t_from: float, pred) -> tuple[float, int, int, int] | None:
@@ -340,7 +342,7 @@ def _stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "std": {},
         "n": {},
     }
-    if names_of(rows) is AIDED_NAMES:
+    if "profile" in names_of(rows):
         imp = [float(r["impact_speed"]) for r in rows]
         out["touchdown_at_most_1"] = sum(1 for v in imp if v <= SOFT_TOUCHDOWN)
     for name in (n for n in names_of(rows) if n not in TEXT_COLUMNS + ID_COLUMNS):

@@ -31,6 +31,7 @@ from vehicle.errormodel import draw_accel_bias, draw_errors, set_plant
 from vehicle.firmware import LEARNT
 
 REC_EVERY = 8  # steps between recorded rows: 800 Hz / 8 = 100 Hz
+RECORD_EVERY = 4  # the flight recorder's rows (--record): 200 Hz; REC_EVERY is a multiple
 CHUNK = 0.25  # s of simulated time per kernel call (one progress-bar tick)
 
 VARIANTS = ("model", "ideal")
@@ -61,6 +62,7 @@ class Result:
     rec: np.ndarray  # (M, n, len(sim.REC_FIELDS)) float32, NaN after a trial stopped
     rec_every: int
     sim_seconds: float  # wall time spent in the simulator kernel
+    flight: np.ndarray | None = None  # (M, n, NREC) at RECORD_EVERY, with --record
 
 
 def trial_seed(seed: int, case_index: int, trial: int) -> int:
@@ -242,9 +244,20 @@ def simulate(
 
 
 def run(
-    c: Campaign, ideal_too: bool = False, progress: Callable[[float], None] | None = None
+    c: Campaign,
+    ideal_too: bool = False,
+    progress: Callable[[float], None] | None = None,
+    record: bool = False,
 ) -> Result:
+    """Fly the campaign. ``record``: also keep the states at RECORD_EVERY (200 Hz) for the flight
+    recorder (Result.flight); the metrics still read the 100 Hz rows, every second of them."""
     b, trials = build(c, ideal_too or c.ideal_too)
     t0 = time.perf_counter()
-    rec = simulate(b, c.duration, progress)
-    return Result(c, trials, b, rec, REC_EVERY, time.perf_counter() - t0)
+    every = RECORD_EVERY if record else REC_EVERY
+    rec = simulate(b, c.duration, progress, rec_every=every)
+    flight = rec if record else None
+    if record:
+        rec = np.ascontiguousarray(rec[:, :: REC_EVERY // RECORD_EVERY])
+    r = Result(c, trials, b, rec, REC_EVERY, time.perf_counter() - t0)
+    r.flight = flight
+    return r

@@ -1,0 +1,246 @@
+"""`arena record`: the flight recorder, a Zenoh client like any other (role recorder).
+
+It subscribes to every vehicle's telemetry, commands and state updates, the vehicle processes'
+truth batches, the mocap service's batches, the fault events and the liveliness tokens,
+and writes them as they come into one MCAP file (channels.flight_log), with a
+``foxglove.PoseInFrame`` channel per vehicle drawn from its true pose (at most POSE_RATE Hz).
+
+- Zenoh's threads only queue (key, payload, arrival time); the main loop decodes and writes, so a
+  slow disk never holds a subscriber. Payloads that do not decode are counted as rejected,
+  never written.
+- Log time is the capture time the message carries (a vehicle's own clock, the mocap service's,
+  a command's send time), mapped onto the wall clock by its offset at the first message of that
+  clock (re-anchored if the clock restarts); a message without a stamp is logged at arrival.
+  Publish time is the arrival.
+- The per-vehicle truth and mocap keys are not subscribed: the batches carry the same poses, and
+  a subscriber there would make every vehicle process and the mocap service publish each vehicle
+  on its own key as well.
+- Leases are never read (their tokens are the owners' secrets) and the lease fields of commands
+  and updates are written as 0.
+- Per channel it counts sequence gaps (a message the arena sent that the recorder did not get).
+- Chunks close every second: a recorder killed outright leaves a file readable up to then;
+  Ctrl-C or SIGTERM finishes the file (summary, index) and prints what it wrote.
+"""
+
+from __future__ import annotations
+
+import collections
+import sys
+import time
+from dataclasses import dataclass, field
+
+import msgspec
+import zenoh
+
+from channels import faults, keys
+from channels import flight_log as fl
+from channels import messages as msg
+from channels import session as zs
+from channels.runtime import SignalStop, undeclare_quietly
+
+POSE_RATE = 50.0  # Hz of the per-vehicle pose channel
+REANCHOR = 1.0  # s: a stamp this far from its clock's mapping is a restarted clock
+
+
+@dataclass
+class Clock:
+    """One sender's clock mapped onto the wall clock (ns)."""
+
+    offset: int | None = None
+
+    def log_ns(self, stamp_ns: int, arrival_ns: int) -> int:
+        if self.offset is None or abs(stamp_ns + self.offset - arrival_ns) > REANCHOR * 1e9:
+            self.offset = arrival_ns - stamp_ns
+        return stamp_ns + self.offset
+
+
+@dataclass
+class Stats:
+    """What the recorder saw per channel: messages written, sequence gaps, rejected payloads."""
+
+    written: collections.Counter = field(default_factory=collections.Counter)
+    gaps: collections.Counter = field(default_factory=collections.Counter)
+    rejected: collections.Counter = field(default_factory=collections.Counter)
+    last_seq: dict = field(default_factory=dict)
+
+    def seq(self, topic: str, seq: int) -> None:
+        last = self.last_seq.get(topic)
+        if last is not None and seq > last + 1:
+            self.gaps[topic] += seq - last - 1
+        if last is None or seq > last:
+            self.last_seq[topic] = seq
+
+
+KINDS = {
+    "telemetry": msg.Telemetry,
+    "cmd": msg.Command,
+    "update": msg.StateUpdate,
+}
+
+
+class Recorder:
+    def __init__(self, session, arena: str, path: str, vehicles: list[str] | None = None):
+        self.session, self.arena = session, arena
+        self.only = set(vehicles) if vehicles else None
+        self.log = fl.FlightLog(path)
+        self.stats = Stats()
+        self.queue: collections.deque = collections.deque()
+        self.clocks: dict[tuple, Clock] = collections.defaultdict(Clock)
+        self.t_pose: dict[str, int] = {}
+        self.t_start = time.monotonic()
+        self.closing = False
+        ids = sorted(self.only) if self.only else [keys.WILD]
+        exprs = [
+            keys.batch(arena, keys.WILD, "truth"),
+            keys.batch(arena, keys.MOCAP_SOURCE, "mocap"),
+        ]
+        for vid in ids:
+            exprs += [keys.telemetry(arena, vid), keys.cmd(arena, vid), keys.update(arena, vid)]
+        exprs.append(keys.fault(arena, keys.WILD, keys.WILD))
+        self.subs = [zs.callback_subscriber(session, e, self._arrived) for e in exprs]
+        self.alive = zs.liveliness_subscriber(session, keys.alive(arena, keys.WILD, keys.WILD))
+
+    def _arrived(self, sample: zenoh.Sample) -> None:  # Zenoh's thread: queue, nothing else
+        if self.closing:
+            return
+        self.queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+    def drain(self, liveliness: bool = True) -> int:
+        """Write every queued sample and liveliness change; how many there were."""
+        n = 0
+        while True:
+            try:
+                key, payload, arrival = self.queue.popleft()
+            except IndexError:
+                break
+            self._write(key, payload, arrival)
+            n += 1
+        while liveliness and (s := self.alive.try_recv()) is not None:
+            alive = s.kind == zenoh.SampleKind.PUT
+            topic = f"{keys.arena_root(self.arena)}/liveliness"
+            self.log.write(topic, fl.Liveliness(str(s.key_expr), alive), time.time_ns())
+            self.stats.written[topic] += 1
+            n += 1
+        if not self.closing:
+            self.log.tick()
+        return n
+
+    def _write(self, key: str, payload: bytes, arrival: int) -> None:
+        parts = key.split("/")
+        try:
+            if len(parts) >= 4 and parts[2] == "vehicle":
+                vid, leaf = parts[3], parts[4]
+                m = msg.decode(payload, KINDS[leaf])
+                if isinstance(m, msg.Command | msg.StateUpdate):
+                    m = msgspec.structs.replace(m, lease=0)  # the owner's secret stays out
+                self.stats.seq(key, m.seq)
+                if leaf == "telemetry":
+                    log_ns = self.clocks["vehicle", vid].log_ns(int(m.t * 1e9), arrival)
+                elif leaf == "cmd" and m.sent_ns > 0:
+                    log_ns = m.sent_ns
+                else:
+                    log_ns = arrival
+            elif len(parts) >= 5 and parts[2] == "batch" and parts[4] == "truth":
+                m = msg.decode(payload, msg.TruthBatch)
+                self.stats.seq(key, m.seq)
+                log_ns = self.clocks["vehicles", parts[3]].log_ns(int(m.t * 1e9), arrival)
+                self._poses(m, log_ns)
+            elif len(parts) >= 5 and parts[2] == "batch":
+                m = msg.decode(payload, msg.MocapBatch)
+                log_ns = self.clocks["mocap", ""].log_ns(int(m.t * 1e9), arrival)
+                if self.only is not None:
+                    keep = [i for i, v in enumerate(m.ids) if v in self.only]
+                    m = msgspec.structs.replace(
+                        m,
+                        ids=[m.ids[i] for i in keep],
+                        seqs=[m.seqs[i] for i in keep],
+                        rows=[m.rows[i] for i in keep],
+                        ts=[m.ts[i] for i in keep] if m.ts else [],
+                    )
+            elif len(parts) >= 3 and parts[2] == "fault":
+                m = faults.decode_event(payload)
+                log_ns = int(m.t * 1e9) if m.t > 0 else arrival
+            else:
+                self.stats.rejected[key] += 1
+                return
+        except (msg.RejectedMessage, msgspec.DecodeError, msgspec.ValidationError, KeyError):
+            self.stats.rejected[key] += 1
+            return
+        self.log.write(key, m, log_ns, arrival)
+        self.stats.written[key] += 1
+
+    def _poses(self, m: msg.TruthBatch, log_ns: int) -> None:
+        every = int(1e9 / POSE_RATE)
+        for vid, row in zip(m.ids, m.rows, strict=True):
+            if self.only is not None and vid not in self.only:
+                continue
+            if log_ns - self.t_pose.get(vid, -every) < every * 0.9:
+                continue
+            self.t_pose[vid] = log_ns
+            topic = f"{keys.arena_root(self.arena)}/vehicle/{vid}/pose"
+            x, y, z, qw, qx, qy, qz = row[:7]
+            self.log.write_pose(topic, log_ns, x, y, z, qw, qx, qy, qz)
+            self.stats.written[topic] += 1
+
+    def close(self) -> None:
+        """Finish the file first (a stopping arena may take the router down with it, and an
+        undeclaration can then wait), then let go of the subscriptions."""
+        self.closing = True
+        self.drain()
+        self.log.close()
+        undeclare_quietly(*self.subs, self.alive)
+
+    def report(self) -> str:
+        """What it wrote: messages and gaps per kind of channel, bytes, rejected."""
+        by_kind: dict[str, list[int]] = {}
+        for topic, n in self.stats.written.items():
+            kind = _kind(topic)
+            k = by_kind.setdefault(kind, [0, 0, 0])
+            k[0] += n
+            k[1] += 1
+        for topic, g in self.stats.gaps.items():
+            by_kind.setdefault(_kind(topic), [0, 0, 0])[2] += g
+        secs = time.monotonic() - self.t_start
+        lines = [f"arena record: {self.log.path}: {secs:.1f} s, {self.log.bytes} bytes of messages"]
+        for kind in sorted(by_kind):
+            n, ch, g = by_kind[kind]
+            lines.append(f"  {kind:<10} {n:>9} messages on {ch:>4} channels, {g} lost (seq gaps)")
+        rejected = sum(self.stats.rejected.values())
+        lines.append(f"  dropped: {sum(self.stats.gaps.values())} lost, {rejected} rejected")
+        return "\n".join(lines)
+
+
+def _kind(topic: str) -> str:
+    parts = topic.split("/")
+    if len(parts) >= 5 and parts[2] in ("vehicle", "batch"):
+        return parts[4] if parts[2] == "vehicle" else f"{parts[4]} batch"
+    return parts[2] if len(parts) > 2 else topic
+
+
+def run(
+    connect: list[str] | None,
+    arena: str,
+    path: str,
+    vehicles: list[str] | None = None,
+    duration: float = 0.0,
+    credential=None,
+    log=sys.stderr,
+) -> int:
+    """Record until SIGINT/SIGTERM (or ``duration`` s); print what was written."""
+    session = zs.open_session(connect=connect, credential=credential)
+    rec = Recorder(session, arena, path, vehicles)
+    stop = SignalStop()
+    print(f"arena record: recording arena {arena} to {path} (Ctrl-C stops)", file=log, flush=True)
+    t0 = time.monotonic()
+    try:
+        while not stop.flag:
+            if rec.drain() == 0:
+                time.sleep(0.005)
+            if duration and time.monotonic() - t0 >= duration:
+                break
+    finally:
+        stop.restore()
+        rec.close()
+        session.close()
+        print(rec.report(), file=log, flush=True)
+    return 0

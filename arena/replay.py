@@ -1,0 +1,224 @@
+"""`arena replay FILE.mcap`: a recording republished in real time (or at ``--rate``) onto a
+private arena, so `arena dashboard --arena replay-…` shows it as if it were live.
+
+Every recorded wire message (telemetry, commands, updates, truth and mocap batches, fault
+events) is put again, msgpack-encoded as the live processes put it, on its key with the arena
+chunk replaced; liveliness tokens are declared and withdrawn as they were. The arena is
+``replay-<recorded arena>`` unless ``--arena`` names another ``replay-…`` one: a replay never
+writes on a live fleet's keys (leases are not recorded, so no vehicle would obey it anyway, but
+its telemetry would mislead a ground station or an operator).
+
+A campaign recording (trials.mcap) holds truth and the onboard estimate, not telemetry:
+``--trial N`` replays its trial N, publishing the truth as the vehicle processes' truth batch and
+the estimate and phase as telemetry, so the dashboard draws it like a live vehicle.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+
+import msgspec
+import zenoh
+from mcap.reader import make_reader
+
+from channels import faults, keys
+from channels import flight_log as fl
+from channels import messages as msg
+from channels import session as zs
+from channels.args import UsageError
+from channels.credentials import REPLAY_PREFIX
+from channels.runtime import SignalStop, undeclare_quietly
+
+PREFIX = REPLAY_PREFIX
+MAGIC = b"\x89MCAP0\r\n"  # the MCAP file signature
+
+
+def replay_arena(name: str) -> str:
+    """A replay arena's name: ``replay-<name>`` unless it is one already."""
+    return name if name.startswith(PREFIX) else PREFIX + name
+
+
+def open_recording(path: str):
+    """(reader, file) of a complete recording; a bad file is one UsageError line."""
+    try:
+        f = open(path, "rb")  # noqa: SIM115
+    except OSError as exc:
+        raise UsageError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    magic = f.read(len(MAGIC))
+    f.seek(0)
+    try:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+    except Exception as exc:  # mcap raises several kinds for a foreign file
+        f.close()
+        if magic == MAGIC:
+            raise UsageError(
+                f"{path}: an MCAP file cut short (no footer: its recorder was killed?); "
+                "its chunks can still be read, but it cannot be replayed"
+            ) from None
+        raise UsageError(f"{path}: not an MCAP recording ({_one_line(exc)})") from None
+    if summary is None or not summary.channels:
+        f.close()
+        raise UsageError(f"{path}: not a complete MCAP recording (no summary: cut short?)")
+    names = {s.name for s in summary.schemas.values()}
+    if not any(n.startswith(fl.SCHEMA_PREFIX) for n in names):
+        f.close()
+        raise UsageError(f"{path}: not a zenoh-arena recording (schemas {sorted(names)[:3]})")
+    return reader, f
+
+
+def _one_line(exc: Exception) -> str:
+    return " ".join(str(exc).split())[:160]
+
+
+def _arena_of(topic: str) -> str:
+    parts = topic.split("/")
+    return parts[1] if len(parts) > 1 and parts[0] == keys.ROOT else ""
+
+
+class Replay:
+    def __init__(self, session, path: str, arena: str | None, trial: int | None):
+        self.session = session
+        self.reader, self.file = open_recording(path)
+        summary = self.reader.get_summary()
+        topics = [c.topic for c in summary.channels.values()]
+        recorded = sorted({_arena_of(t) for t in topics if _arena_of(t)})
+        self.prefix = None
+        if trial is not None:
+            want = [a for a in recorded if a.endswith(f"-{trial:05d}")]
+            if not want:
+                raise UsageError(f"{path}: no trial {trial} in this recording")
+            self.prefix = keys.arena_root(want[0])
+            recorded = want
+        elif len(recorded) != 1:
+            raise UsageError(
+                f"{path}: holds {len(recorded)} arenas (a campaign recording?): choose one "
+                "with --trial N"
+            )
+        self.source = recorded[0]
+        self.arena = keys.check_id(replay_arena(arena or self.source), "--arena")
+        if not self.arena.startswith(PREFIX):
+            raise UsageError(f"--arena {arena}: a replay's arena must start with {PREFIX!r}")
+        self.tokens: dict[str, zenoh.LivelinessToken] = {}
+        self.truth_seq = 0
+        self.put = 0
+
+    def key(self, topic: str) -> str:
+        return keys.arena_root(self.arena) + topic[len(keys.arena_root(self.source)) :]
+
+    def messages(self, t_from: float, t_to: float):
+        """(log time s from the start, topic, Struct) of the selected messages, in time order."""
+        start = None
+        for schema, channel, m in self.reader.iter_messages(log_time_order=True):
+            if self.prefix is not None and not channel.topic.startswith(self.prefix + "/"):
+                continue
+            if schema is None or schema.name == fl.POSE_SCHEMA_NAME:
+                continue  # derived for viewers, not a wire message
+            if start is None:
+                start = m.log_time
+            t = (m.log_time - start) / 1e9
+            if t < t_from:
+                continue
+            if t > t_to:
+                break
+            yield t, channel.topic, fl.decode(schema.name, m.data)
+
+    def publish(self, topic: str, m) -> None:
+        key = self.key(topic)
+        if isinstance(m, fl.Liveliness):
+            alive_key = self.key(m.key) if m.key.startswith(keys.ROOT + "/") else m.key
+            if m.alive and alive_key not in self.tokens:
+                self.tokens[alive_key] = zs.declare_alive(self.session, alive_key)
+            elif not m.alive and alive_key in self.tokens:
+                undeclare_quietly(self.tokens.pop(alive_key))
+            return
+        if isinstance(m, msg.Truth):  # a campaign trial: its truth as a vehicle process's batch
+            vid = topic.split("/")[3]
+            self._alive(vid)
+            row = (m.x, m.y, m.z, m.qw, m.qx, m.qy, m.qz, m.vx, m.vy, m.vz)
+            self.truth_seq += 1
+            batch = msg.TruthBatch(seq=self.truth_seq, t=m.t, ids=[vid], rows=[row])
+            self.session.put(keys.batch(self.arena, vid, "truth"), msg.encode(batch))
+        elif isinstance(m, fl.Estimate):
+            vid = topic.split("/")[3]
+            self._alive(vid)
+            tel = _telemetry(vid, m, self.put)
+            self.session.put(keys.telemetry(self.arena, vid), msg.encode(tel))
+        elif isinstance(m, faults.Fault | faults.Clear):
+            self.session.put(key, faults.encode(m))
+        elif isinstance(m, msgspec.Struct) and not isinstance(m, fl.Trial | msg.Transition):
+            self.session.put(key, msg.encode(m))
+        else:
+            return
+        self.put += 1
+
+    def _alive(self, vid: str) -> None:
+        k = keys.alive(self.arena, "vehicle", vid)
+        if k not in self.tokens:
+            self.tokens[k] = zs.declare_alive(self.session, k)
+
+    def close(self) -> None:
+        undeclare_quietly(*self.tokens.values())
+        self.tokens.clear()
+        self.file.close()
+
+
+def _telemetry(vid: str, e: fl.Estimate, seq: int) -> msg.Telemetry:
+    """A campaign trial's estimate and phase as the telemetry a live vehicle would send."""
+    lim = msg.MAX_SPEED
+    return msg.Telemetry(
+        seq=seq, id=vid, t=e.t, phase=e.phase, reason="replay",
+        x=e.x, y=e.y, z=e.z,
+        vx=min(max(e.vx, -lim), lim), vy=min(max(e.vy, -lim), lim), vz=min(max(e.vz, -lim), lim),
+        phi=e.phi, theta=e.theta, psi=e.psi, cmd_age=0.0, update_age=0.0,
+        mocap_ok=e.phase == "offboard", rejected_cmd=0, rejected_update=0, rejected_decode=0,
+        stale_cmd=0, steps=0, late_steps=0,
+    )  # fmt: skip
+
+
+def run(
+    path: str,
+    connect: list[str] | None,
+    arena: str | None = None,
+    rate: float = 1.0,
+    loop: bool = False,
+    t_from: float = 0.0,
+    t_to: float = math.inf,
+    trial: int | None = None,
+    credential=None,
+    log=sys.stderr,
+) -> int:
+    """Republish the recording until it ends (or forever with ``loop``), or SIGINT/SIGTERM."""
+    session = zs.open_session(connect=connect, credential=credential)
+    rp = None
+    stop = SignalStop()
+    try:
+        rp = Replay(session, path, arena, trial)
+        print(
+            f"arena replay: {path} ({rp.source}) onto arena {rp.arena} at {rate:g}x"
+            f"{', looping' if loop else ''}: `arena dashboard --arena {rp.arena}` shows it",
+            file=log,
+            flush=True,
+        )
+        while not stop.flag:
+            t0 = time.monotonic()
+            for t, topic, m in rp.messages(t_from, t_to):
+                due = t0 + (t - t_from) / rate
+                while not stop.flag and (wait := due - time.monotonic()) > 0:
+                    time.sleep(min(wait, 0.05))
+                if stop.flag:
+                    break
+                rp.publish(topic, m)
+            if not loop or stop.flag:
+                break
+            rp.file.close()
+            rp.reader, rp.file = open_recording(path)  # from the start again
+    finally:
+        stop.restore()
+        if rp is not None:
+            print(f"arena replay: {rp.put} messages put", file=log, flush=True)
+            rp.close()
+        session.close()
+    return 0
