@@ -117,7 +117,7 @@ def test_a_recorded_campaign_names_each_trial_in_trials_mcap(tmp_path):
         rows = list(csv.DictReader(fh))
     assert [r["recording"] for r in rows] == ["arena/rec_test-00000", "arena/rec_test-00001"]
     by_topic: dict[str, list] = {}
-    for topic, schema, ns, m, _ in _read_all(out / "trials.mcap"):
+    for topic, _schema, ns, m, _ in _read_all(out / "trials.mcap"):
         by_topic.setdefault(topic, []).append((ns, m))
     for r in rows:
         base = f"{r['recording']}/vehicle/v01"
