@@ -8,6 +8,9 @@ chunk replaced; liveliness tokens are declared and withdrawn as they were. The a
 writes on a live fleet's keys (leases are not recorded, so no vehicle would obey it anyway, but
 its telemetry would mislead a ground station or an operator).
 
+It publishes where it stands on ``arena/<replay arena>/replay/state`` (5 Hz) and obeys play,
+pause, seek and rate on ``…/replay/control``: the dashboard's replay bar.
+
 A campaign recording (trials.mcap) holds truth and the onboard estimate, not telemetry:
 ``--trial N`` replays its trial N, publishing the truth as the vehicle processes' truth batch and
 the estimate and phase as telemetry, so the dashboard draws it like a live vehicle.
@@ -108,19 +111,22 @@ class Replay:
     def key(self, topic: str) -> str:
         return keys.arena_root(self.arena) + topic[len(keys.arena_root(self.source)) :]
 
+    def span(self) -> tuple[int, float]:
+        """(first log time ns, duration s) of the recording."""
+        st = self.reader.get_summary().statistics
+        return st.message_start_time, (st.message_end_time - st.message_start_time) / 1e9
+
     def messages(self, t_from: float, t_to: float):
-        """(log time s from the start, topic, Struct) of the selected messages, in time order."""
-        start = None
-        for schema, channel, m in self.reader.iter_messages(log_time_order=True):
+        """(log time s from the start, topic, Struct) of the selected messages from ``t_from``,
+        in time order."""
+        start, _ = self.span()
+        it = self.reader.iter_messages(log_time_order=True, start_time=start + int(t_from * 1e9))
+        for schema, channel, m in it:
             if self.prefix is not None and not channel.topic.startswith(self.prefix + "/"):
                 continue
             if schema is None or schema.name == fl.POSE_SCHEMA_NAME:
                 continue  # derived for viewers, not a wire message
-            if start is None:
-                start = m.log_time
             t = (m.log_time - start) / 1e9
-            if t < t_from:
-                continue
             if t > t_to:
                 break
             yield t, channel.topic, fl.decode(schema.name, m.data)
@@ -178,6 +184,37 @@ def _telemetry(vid: str, e: fl.Estimate, seq: int) -> msg.Telemetry:
     )  # fmt: skip
 
 
+class Player:
+    """The playhead: recording time advancing at ``rate`` while not paused."""
+
+    def __init__(self, t: float, rate: float):
+        self.rate, self.paused = rate, False
+        self._at(t)
+
+    def _at(self, t: float) -> None:
+        self.t0, self.wall0 = t, time.monotonic()
+
+    def now(self) -> float:
+        if self.paused:
+            return self.t0
+        return self.t0 + (time.monotonic() - self.wall0) * self.rate
+
+    def seek(self, t: float) -> None:
+        self._at(t)
+
+    def set_rate(self, rate: float) -> None:
+        self._at(self.now())
+        self.rate = rate
+
+    def pause(self, on: bool) -> None:
+        if on != self.paused:
+            self._at(self.now())
+            self.paused = on
+
+
+STATE_EVERY = 0.2  # s between replay state messages
+
+
 def run(
     path: str,
     connect: list[str] | None,
@@ -190,31 +227,63 @@ def run(
     credential=None,
     log=sys.stderr,
 ) -> int:
-    """Republish the recording until it ends (or forever with ``loop``), or SIGINT/SIGTERM."""
+    """Republish the recording until it ends (or forever with ``loop``), or SIGINT/SIGTERM,
+    obeying the replay bar's controls meanwhile."""
     session = zs.open_session(connect=connect, credential=credential)
     rp = None
     stop = SignalStop()
     try:
         rp = Replay(session, path, arena, trial)
+        _, duration = rp.span()
+        t_end = min(t_to, duration)
+        controls = zs.queue_subscriber(session, keys.replay(rp.arena, "control"), 64)
+        state_key = keys.replay(rp.arena, "state")
         print(
-            f"arena replay: {path} ({rp.source}) onto arena {rp.arena} at {rate:g}x"
-            f"{', looping' if loop else ''}: `arena dashboard --arena {rp.arena}` shows it",
+            f"arena replay: {path} ({rp.source}, {duration:.1f} s) onto arena {rp.arena} at "
+            f"{rate:g}x{', looping' if loop else ''}: `arena dashboard --arena {rp.arena}` "
+            "shows it",
             file=log,
             flush=True,
         )
+        player = Player(t_from, rate)
+        stream = rp.messages(t_from, t_end)
+        pending = next(stream, None)
+        t_state = -math.inf
         while not stop.flag:
-            t0 = time.monotonic()
-            for t, topic, m in rp.messages(t_from, t_to):
-                due = t0 + (t - t_from) / rate
-                while not stop.flag and (wait := due - time.monotonic()) > 0:
-                    time.sleep(min(wait, 0.05))
-                if stop.flag:
+            while (c := controls.try_recv()) is not None:
+                try:
+                    ctl = msg.decode(c.payload.to_bytes(), msg.ReplayControl)
+                except msg.RejectedMessage:
+                    continue
+                if ctl.action == "seek":
+                    player.seek(min(ctl.value, t_end))
+                    stream = rp.messages(player.now(), t_end)
+                    pending = next(stream, None)
+                elif ctl.action == "rate" and 0.01 <= ctl.value <= 100.0:
+                    player.set_rate(ctl.value)
+                else:
+                    player.pause(ctl.action == "pause")
+            now = player.now()
+            while pending is not None and pending[0] <= now:
+                rp.publish(pending[1], pending[2])
+                pending = next(stream, None)
+            if pending is None and not player.paused and now >= t_end:
+                if not loop:
                     break
-                rp.publish(topic, m)
-            if not loop or stop.flag:
-                break
-            rp.file.close()
-            rp.reader, rp.file = open_recording(path)  # from the start again
+                player.seek(t_from)
+                stream = rp.messages(t_from, t_end)
+                pending = next(stream, None)
+            if time.monotonic() - t_state >= STATE_EVERY:
+                t_state = time.monotonic()
+                st = msg.ReplayState(
+                    source=path.rsplit("/", 1)[-1][-64:], t=min(max(now, 0.0), t_end),
+                    duration=t_end if math.isfinite(t_end) else duration,
+                    rate=player.rate, paused=player.paused,
+                )  # fmt: skip
+                session.put(state_key, msg.encode(st))
+            due = pending[0] if pending is not None else now + 0.02
+            wait = (due - now) / player.rate if not player.paused else 0.02
+            time.sleep(min(max(wait, 0.0), 0.02))
     finally:
         stop.restore()
         if rp is not None:

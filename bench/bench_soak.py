@@ -30,7 +30,7 @@ from channels import messages as msg  # noqa: E402
 from channels import session as zs  # noqa: E402
 from tests.live_helpers import ArenaUp, free_port  # noqa: E402
 
-FAILSAFE = ("emergency_hover", "emergency_landing", "motors_off")
+FAILSAFE = ("emergency_hover", "crash_landing", "soft_landing", "motors_off")
 FLEET_WINDOW = 0.2  # s: entries this close together are one event
 
 

@@ -136,7 +136,9 @@ def permissions(c: Credential) -> list[Allow]:
         out += subscribe(keys.cmd(A, W), keys.update(A, W))
     elif c.role in ("observer", "operator"):
         out += _observe()
+        out += subscribe(keys.replay(A, "state"))
         if c.role == "operator":
+            out += publish(keys.replay(A, "control"))  # the dashboard's replay bar
             out += publish(keys.fault(A, W, W))
             out += serve(keys.faults(A))
     return out

@@ -139,6 +139,17 @@ def fault(arena: str | None, kind: str, target: str = FAULT_ALL) -> str:
     )
 
 
+REPLAY_LEAVES: frozenset[str] = frozenset({"state", "control"})
+
+
+def replay(arena: str | None, leaf: str) -> str:
+    """``arena/<arena>/replay/<leaf>``: a replay's state (``state``) and its controls
+    (``control``), in a replay arena."""
+    if leaf not in REPLAY_LEAVES:
+        raise ValueError(f"invalid replay leaf {leaf!r}: expected one of {sorted(REPLAY_LEAVES)}")
+    return f"{arena_root(arena)}/replay/{leaf}"
+
+
 def faults(arena: str | None = None) -> str:
     """``arena/<arena>/faults``: the queryable answering with the faults currently in force."""
     return f"{arena_root(arena)}/faults"

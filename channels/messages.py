@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from typing import Annotated
+from typing import Annotated, Literal
 
 import msgspec
 
@@ -230,6 +230,26 @@ class Telemetry(msgspec.Struct, frozen=True, tag="telemetry"):
     lease_tag: int = 0  # lease_tag(token) of its lease: its owner knows the lease is its own
     foreign: int = 0  # commands and updates refused: not from the owner's lease
     firmware: str = "paper"  # the firmware profile it flies: paper, aided (vehicle.config)
+
+
+class ReplayState(msgspec.Struct, frozen=True, tag="replay-state"):
+    """`arena replay` -> dashboards, 5 Hz: where the replay stands (recording seconds)."""
+
+    source: str  # the recording's file name
+    t: Annotated[float, msgspec.Meta(ge=0.0, le=1e9)]
+    duration: Annotated[float, msgspec.Meta(ge=0.0, le=1e9)]
+    rate: Annotated[float, msgspec.Meta(ge=0.01, le=100.0)]
+    paused: bool
+    schema: Schema = SCHEMA
+
+
+class ReplayControl(msgspec.Struct, frozen=True, tag="replay-control"):
+    """A dashboard -> `arena replay`: play, pause, seek to ``value`` s, or play at rate
+    ``value``."""
+
+    action: Literal["play", "pause", "seek", "rate"]
+    value: Annotated[float, msgspec.Meta(ge=0.0, le=1e9)] = 0.0
+    schema: Schema = SCHEMA
 
 
 Message = Command | Lease | StateUpdate | MocapPose | Truth | Telemetry | TruthBatch | MocapBatch

@@ -25,6 +25,7 @@ import zenoh
 from channels import fault_board, faults, keys
 from channels import messages as msg
 from channels import session as zs
+from channels.credentials import REPLAY_PREFIX
 from dashboard import state as st
 from dashboard.panels import Panels
 from dashboard.scene import ArenaScene
@@ -70,6 +71,7 @@ class Dashboard:
         self.work_ms = 0.0
         self.samples = 0
         self.errors: list[str] = []
+        self.replay_state: msg.ReplayState | None = None  # the newest, in a replay arena
 
     # ---- lifecycle ----------------------------------------------------------------------------
     def start(self) -> Dashboard:
@@ -96,8 +98,15 @@ class Dashboard:
             )
         except Exception:  # liveliness is informative only
             self._alive = None
+        self._replay = None  # a replay arena's state, for the replay bar
+        if self.arena.startswith(REPLAY_PREFIX):
+            self._replay = s.declare_subscriber(
+                keys.replay(a, "state"), zenoh.handlers.RingChannel(4)
+            )
         self._subs = [
-            h for h in (self._tel, self._truth, self._fault, self._alive) if h is not None
+            h
+            for h in (self._tel, self._truth, self._fault, self._alive, self._replay)
+            if h is not None
         ]
         self._thread = threading.Thread(target=self._loop, name="dashboard-render", daemon=True)
         self._thread.start()
@@ -182,10 +191,21 @@ class Dashboard:
             self.fleet.log.add_event(f, action="active")
 
     # ---- the render loop ----------------------------------------------------------------------
+    def replay_control(self, action: str, value: float = 0.0) -> None:
+        """The replay bar: send play / pause / seek / rate to the replay of this arena."""
+        ctl = msg.ReplayControl(action=action, value=max(float(value), 0.0))
+        self.session.put(keys.replay(self.arena, "control"), msg.encode(ctl))
+
     def drain(self, now: float) -> int:
         """Move everything waiting on the Zenoh handlers into the fleet state; count samples."""
         n = 0
         fleet = self.fleet
+        if self._replay is not None:
+            while (s := self._replay.try_recv()) is not None:
+                try:
+                    self.replay_state = msg.decode(s.payload.to_bytes(), msg.ReplayState)
+                except msg.RejectedMessage:
+                    continue
         while (s := self._tel.try_recv()) is not None:
             n += 1
             try:

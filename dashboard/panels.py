@@ -14,8 +14,10 @@ import time
 
 import numpy as np
 
+from channels.credentials import REPLAY_PREFIX
 from dashboard import state as st
 
+REPLAY_RATES = ("0.25", "0.5", "1", "2", "4")
 NO_VEHICLE = "(none)"
 PLOT_RATE = 4.0  # Hz: uPlot redraws are the browser's costliest panel update
 NOTIFY_COOLDOWN = 10.0  # s: at most one emergency notification per vehicle in this time
@@ -249,6 +251,10 @@ class Panels:
             gui.add_markdown("**Active faults**")
             self.active = gui.add_html(faults_html([]))
 
+        self.replay_bar = None
+        if dash.arena.startswith(REPLAY_PREFIX):
+            self._replay_bar(gui)
+
         self.f_log = gui.add_folder("Event log", order=40)
         with self.f_log:
             self.log = gui.add_html(log_html([]))
@@ -308,8 +314,50 @@ class Panels:
             self._last[key] = value
             setattr(handle, attr, value)
 
+    def _replay_bar(self, gui) -> None:
+        """Play / pause / seek / rate for the replay this arena shows (`arena replay`)."""
+        self.f_replay = gui.add_folder("Replay", order=5)
+        with self.f_replay:
+            self.replay_info = gui.add_html('<div id="arena-replay" data-t="">waiting</div>')
+            self.replay_buttons = gui.add_button_group("Replay", ("Play", "Pause"))
+            self.replay_time = gui.add_slider("Time (s)", min=0.0, max=1.0, step=0.1,
+                                              initial_value=0.0)  # fmt: skip
+            self.replay_rate = gui.add_dropdown("Rate", REPLAY_RATES, initial_value="1")
+        self.replay_bar = self.replay_time
+        self._replay_set_t = 0.0  # the last time the bar itself showed
+
+        @self.replay_buttons.on_click
+        def _(ev) -> None:
+            self.dash.replay_control("pause" if ev.target.value == "Pause" else "play")
+
+        @self.replay_time.on_update
+        def _(_ev) -> None:
+            if abs(self.replay_time.value - self._replay_set_t) > 0.15:  # the user moved it
+                self.dash.replay_control("seek", self.replay_time.value)
+
+        @self.replay_rate.on_update
+        def _(_ev) -> None:
+            self.dash.replay_control("rate", float(self.replay_rate.value))
+
+    def _update_replay(self) -> None:
+        s = self.dash.replay_state
+        if self.replay_bar is None or s is None:
+            return
+        if abs(self.replay_time.max - s.duration) > 0.05:
+            self.replay_time.max = max(s.duration, 0.1)
+        self._replay_set_t = round(s.t, 1)
+        self.replay_time.value = self._replay_set_t
+        state = "paused" if s.paused else f"playing at {s.rate:g}x"
+        html_ = (
+            f'<div id="arena-replay" data-t="{s.t:.1f}" data-paused="{int(s.paused)}" '
+            f'data-rate="{s.rate:g}"><b>replay</b> of {html.escape(s.source)}: '
+            f"{s.t:.1f} / {s.duration:.1f} s, {state}</div>"
+        )
+        self._set("replay", self.replay_info, "content", html_)
+
     def update(self, now: float) -> None:
         dash, fleet = self.dash, self.dash.fleet
+        self._update_replay()
         ids = fleet.ids()
         self._sync_vehicles(ids)
         rows = fleet.rows(now)

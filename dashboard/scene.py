@@ -2,11 +2,16 @@
 
 Handles are created once and updated in place; the caller batches a frame's updates inside
 ``server.atomic()``. All vehicles are one batched mesh (one message per frame whatever the fleet
-size, per-instance phase colors, and clicks report the instance index), the ghosts at the onboard
-estimate another, and all trails one line-segment node. Lost vehicles (liveliness token gone, see
-dashboard/state.py) leave the live mesh for a translucent violet one at their last known pose,
-labelled "<id> LOST", without trail or ghost: an operator sees at once that they are gone, and where
-they were last.
+size, per-instance phase colors), the ghosts at the onboard estimate another, and all trails one
+line-segment node. The meshes have room for more vehicles than are drawn (unused instances wait
+below the floor), so a vehicle coming or going only updates them: viser cancels a click on a node
+removed and re-added between pointer-down and pointer-up, and a node that lives on keeps every
+click. Clicks are also picked on the server from the click's ray (:func:`pick`): the vehicle
+nearest the ray within reach, wherever it has flown since the pointer went down.
+
+Lost vehicles (liveliness token gone, see dashboard/state.py) leave the live mesh for a
+translucent violet one at their last known pose, labelled "<id> LOST", without trail or ghost: an
+operator sees at once that they are gone, and where they were last.
 """
 
 from __future__ import annotations
@@ -28,6 +33,35 @@ CAMERA_POSITION = (ARENA_MIN[0] - 4.5, ARENA_MIN[1] - 7.5, 7.0)
 CAMERA_LOOK_AT = (0.0, 0.0, 2.5)
 CAMERA_FOV_DEG = 75.0  # viser's default vertical field of view
 DRAW_SCALE = 2.5  # draw vehicles larger than life (x2.5) so they read in a 10 m room
+PICK_RADIUS = 0.6  # m: a click's ray passing this close to a vehicle picks it (drawn size ~0.5)
+PARKED = (0.0, 0.0, -100.0)  # where a mesh's unused instances wait, out of sight
+MIN_CAPACITY = 8
+
+
+def capacity(n: int) -> int:
+    """Instances a batched mesh keeps for n vehicles: the next power of two (at least 8)."""
+    c = MIN_CAPACITY
+    while c < n:
+        c *= 2
+    return c
+
+
+def pick(origin, direction, ids: list[str], pos: np.ndarray, radius: float = PICK_RADIUS):
+    """The vehicle whose position (``pos[i]`` for ``ids[i]``) lies nearest a click's ray within
+    ``radius`` m, the nearest to the camera among those; None if the ray passes none."""
+    if not ids:
+        return None
+    o = np.asarray(origin, dtype=float)
+    d = np.asarray(direction, dtype=float)
+    d = d / max(float(np.linalg.norm(d)), 1e-12)
+    rel = np.asarray(pos, dtype=float) - o
+    along = rel @ d
+    miss = np.linalg.norm(rel - np.outer(along, d), axis=1)
+    ok = (along > 0) & (miss <= radius)
+    if not ok.any():
+        return None
+    i = int(np.flatnonzero(ok)[np.argmin(along[ok])])
+    return ids[i]
 
 
 def _corners(x0, y0, z0, x1, y1, z1) -> np.ndarray:
@@ -158,7 +192,15 @@ class ArenaScene:
         self._trail = None
         self._trail_versions: tuple = ()
         self._selected = None
+        self._drawn_ids: list[str] = []  # live then lost, as in _drawn_pos
+        self._drawn_pos = np.zeros((0, 3), dtype=np.float32)
         self._build_static()
+
+        @server.scene.on_click()
+        def _(ev) -> None:
+            vid = pick(ev.ray_origin, ev.ray_direction, self._drawn_ids, self._drawn_pos)
+            if vid is not None and self.on_select is not None:
+                self.on_select(vid)
 
     def _build_static(self) -> None:
         sc = self.server.scene
@@ -202,11 +244,14 @@ class ArenaScene:
 
     # ---- vehicles -----------------------------------------------------------------------------
     def _rebuild(self, ids: list[str], pos, wxyz, colors, gpos, gwxyz) -> None:
-        """The vehicle set changed: recreate the batched nodes (arrays must keep their length)."""
+        """The fleet outgrew the batched nodes: recreate them with room for more (arrays must
+        keep their length), every instance past the fleet parked."""
         sc = self.server.scene
         for h in (self._body, self._ghost):
             if h is not None:
                 h.remove()
+        n = capacity(len(ids))
+        pos, wxyz, colors, gpos, gwxyz = _padded(n, pos, wxyz, colors, gpos, gwxyz)
         self._body = sc.add_batched_meshes_simple(
             "/vehicles/bodies",
             self._verts,
@@ -232,40 +277,50 @@ class ArenaScene:
             visible=self.show_ghosts,
         )
         self._colors = colors.copy()
-
-        self._on_click(self._body, ids)
+        self._on_click(self._body, lambda: self.ids)
         self.ids = list(ids)
 
-    def _on_click(self, handle, ids: list[str]) -> None:
+    def _on_click(self, handle, ids) -> None:
+        """Clicks on an instance of ``handle``; ``ids()`` maps instance index to vehicle now."""
+
         @handle.on_click
         def _(ev) -> None:
             i = ev.instance_index
-            if i is not None and 0 <= i < len(ids) and self.on_select is not None:
-                self.on_select(ids[i])
+            now = ids()
+            if i is not None and 0 <= i < len(now) and self.on_select is not None:
+                self.on_select(now[i])
 
     def _rebuild_lost(self, fleet: st.FleetState, lost: list[str]) -> None:
-        """The lost set changed: one translucent batched node at their last known poses."""
+        """The lost set changed: one translucent batched node at their last known poses, updated
+        in place while it has room."""
+        self.lost_ids = list(lost)
+        n = len(lost)
+        pos = np.array([fleet.vehicles[vid].position() for vid in lost], np.float32).reshape(n, 3)
+        wxyz = np.array([self._pose(fleet.vehicles[vid])[1] for vid in lost], np.float32)
+        wxyz = wxyz.reshape(n, 4)
+        if self._lost is not None and n <= len(self._lost.batched_positions):
+            cap = len(self._lost.batched_positions)
+            p, q = _padded(cap, pos, wxyz)
+            self._lost.batched_positions = p
+            self._lost.batched_wxyzs = q
+            return
         if self._lost is not None:
             self._lost.remove()
-            self._lost = None
-        self.lost_ids = list(lost)
-        if not lost:
-            return
-        pos = np.array([fleet.vehicles[vid].position() for vid in lost], dtype=np.float32)
-        wxyz = np.array([self._pose(fleet.vehicles[vid])[1] for vid in lost], dtype=np.float32)
+        cap = capacity(n)
+        pos, wxyz = _padded(cap, pos, wxyz)
         self._lost = self.server.scene.add_batched_meshes_simple(
             "/vehicles/lost",
             self._verts,
             self._faces,
             batched_wxyzs=wxyz,
             batched_positions=pos,
-            batched_colors=np.tile(np.array(st.LOST_COLOR, dtype=np.uint8), (len(lost), 1)),
+            batched_colors=np.tile(np.array(st.LOST_COLOR, dtype=np.uint8), (cap, 1)),
             opacity=0.5,
             lod="off",
             cast_shadow=False,
             receive_shadow=False,
         )
-        self._on_click(self._lost, self.lost_ids)
+        self._on_click(self._lost, lambda: self.lost_ids)
 
     def _sync_labels(self, live: list[str], lost: list[str]) -> None:
         """One label per drawn vehicle: its ID, or "<id> LOST"."""
@@ -315,12 +370,15 @@ class ArenaScene:
         lost_changed = lost != self.lost_ids
         if lost_changed:
             self._rebuild_lost(fleet, lost)
+        lost_pos = np.array([fleet.vehicles[vid].position() for vid in lost], np.float32).reshape(
+            len(lost), 3
+        )
         if not ids:
-            if self.ids:  # the last live vehicle went: nothing left in the live meshes
-                for h in (self._body, self._ghost):
-                    if h is not None:
-                        h.remove()
-                self._body = self._ghost = None
+            self._drawn_ids, self._drawn_pos = list(lost), lost_pos
+            if self.ids:  # the last live vehicle went: its meshes stay, every instance parked
+                cap = len(self._body.batched_positions)
+                self._body.batched_positions = np.tile(np.float32(PARKED), (cap, 1))
+                self._ghost.batched_positions = np.tile(np.float32(PARKED), (cap, 1))
                 self.ids = []
                 self._update_trails(fleet, [], now)
             if lost_changed:
@@ -343,17 +401,22 @@ class ArenaScene:
             else:
                 gpos[i], gwxyz[i] = pos[i], wxyz[i]
             colors[i] = st.phase_color(v.phase)
+        self._drawn_ids = ids + lost
+        self._drawn_pos = np.concatenate([pos, lost_pos])
         rebuilt = ids != self.ids
-        if rebuilt:
+        if self._body is None or n > len(self._body.batched_positions):
             self._rebuild(ids, pos, wxyz, colors, gpos, gwxyz)
         else:
+            self.ids = list(ids)
+            cap = len(self._body.batched_positions)
+            pos, wxyz, colors, gpos, gwxyz = _padded(cap, pos, wxyz, colors, gpos, gwxyz)
             self._body.batched_positions = pos
             self._body.batched_wxyzs = wxyz
             if not np.array_equal(colors, self._colors):
                 self._body.batched_colors = colors
                 self._ghost.batched_colors = colors
                 self._colors = colors
-            if self.show_ghosts:
+            if self.show_ghosts or rebuilt:
                 self._ghost.batched_positions = gpos
                 self._ghost.batched_wxyzs = gwxyz
         if rebuilt or lost_changed:
@@ -420,3 +483,18 @@ class ArenaScene:
         else:
             self._trail.points = P
             self._trail.colors = C
+
+
+def _padded(n: int, pos, wxyz, colors=None, gpos=None, gwxyz=None) -> tuple:
+    """The per-instance arrays grown to n rows: the instances past the fleet parked, level."""
+    k = len(pos)
+    out = []
+    for a, fill in ((pos, PARKED), (wxyz, (1.0, 0.0, 0.0, 0.0)), (colors, (0, 0, 0)),
+                    (gpos, PARKED), (gwxyz, (1.0, 0.0, 0.0, 0.0))):  # fmt: skip
+        if a is None:
+            continue
+        b = np.empty((n, a.shape[1]), dtype=a.dtype)
+        b[:k] = a
+        b[k:] = fill
+        out.append(b)
+    return tuple(out)

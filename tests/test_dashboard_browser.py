@@ -33,12 +33,11 @@ CPU (seconds, under load) and is reported, not asserted. Because the fault holds
 fleet stumble (a starved vehicle's command timeout) cannot end the emergency early: the entry taken
 is the last one into the emergency hover before the red row's time.
 
-Selecting by a click in the 3D scene is not exercised here: with viser 1.1.1 and software WebGL,
-a stationary click exactly on a hovering vehicle's hub (the hover highlight shows the raycast hits
-it) reached the server in only 2 to 5 of 6 fresh pages under load, and no condition the page
-exposes tells a click that will be delivered from one that will not; the earlier version of this
-test retried the click up to 8 times. The server side of a scene click (instance index -> vehicle)
-is the same select() the list calls.
+Selecting by a click in the 3D scene: the test clicks where v01 is drawn (its position
+projected through the dashboard's initial camera onto the page's canvas) and waits for the page
+to name v01 selected. The scene keeps its nodes (a node removed and re-added between pointer-down
+and pointer-up loses the click in viser 1.1.1) and picks the vehicle on the server from the
+click's ray, so a click on a vehicle is one selection, whatever else the fleet does meanwhile.
 """
 
 from __future__ import annotations
@@ -49,9 +48,11 @@ import time
 from collections import deque
 from pathlib import Path
 
+import numpy as np
 import pytest
 from playwright import sync_api as playwright_api
 
+from dashboard.scene import CAMERA_FOV_DEG, CAMERA_LOOK_AT, CAMERA_POSITION
 from tests.live_helpers import LiveArena, free_port
 
 pytestmark = [pytest.mark.browser, pytest.mark.live]  # Chromium, and the live fleet it shows
@@ -215,6 +216,23 @@ def row(vid: str, **attrs: str) -> str:
     )
 
 
+def screen_point(page, p) -> tuple[float, float]:
+    """Where world point ``p`` appears on the page: projected through the dashboard's initial
+    camera (dashboard.scene) onto the largest canvas."""
+    boxes = [b for b in (c.bounding_box() for c in page.locator("canvas").all()) if b]
+    box = max(boxes, key=lambda b: b["width"] * b["height"])
+    cam, look = np.array(CAMERA_POSITION), np.array(CAMERA_LOOK_AT)
+    f = (look - cam) / np.linalg.norm(look - cam)
+    r = np.cross(f, (0.0, 0.0, 1.0))
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    d = np.asarray(p, dtype=float) - cam
+    t = np.tan(np.radians(CAMERA_FOV_DEG) / 2)
+    aspect = box["width"] / box["height"]
+    nx, ny = (d @ r) / ((d @ f) * t * aspect), (d @ u) / ((d @ f) * t)
+    return box["x"] + (nx + 1) / 2 * box["width"], box["y"] + (1 - ny) / 2 * box["height"]
+
+
 def fleet_text(page) -> str:
     try:
         return page.locator("#arena-fleet").inner_html(timeout=5000)
@@ -277,6 +295,12 @@ def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
                 wait_dom(page, '#arena-vehicle-info[data-selected="v02"]', "v02 selected")
                 mark("selected v02 from the list")
                 wait_text(page, "arena-vehicle-info", "firmware paper")  # its profile
+
+                # 1b. select v01 by clicking it in the 3D scene
+                v = watcher.tel["v01"]
+                page.mouse.click(*screen_point(page, (v.x, v.y, v.z)))
+                wait_dom(page, '#arena-vehicle-info[data-selected="v01"]', "v01 clicked")
+                mark("selected v01 by a click in the scene")
 
                 # 2. kill v02: its token goes, and the page says it is lost
                 click(page, "v02", "Kill")

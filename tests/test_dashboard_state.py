@@ -324,30 +324,36 @@ def test_liveliness_before_telemetry_is_remembered():
 
 def test_scene_draws_a_lost_vehicle_as_a_labelled_marker_and_back():
     """The real viser scene (no browser): a lost vehicle leaves the live mesh and its trail for the
-    translucent marker, labelled "<id> LOST"; it returns to the live mesh when it reports again."""
+    translucent marker, labelled "<id> LOST"; it returns to the live mesh when it reports again.
+    The nodes are never removed and re-added meanwhile (a click in flight would be cancelled):
+    their spare instances wait below the floor."""
     import viser
 
-    from dashboard.scene import ArenaScene
+    from dashboard.scene import PARKED, ArenaScene
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:
         scene = ArenaScene(server)
         fleet = flying_pair()
         scene.update(fleet, 0.5)
+        body, ghost = scene._body, scene._ghost
         assert scene.ids == ["v01", "v02"] and scene.lost_ids == []
-        assert len(scene._body.batched_positions) == 2 and scene._lost is None
+        assert scene._lost is None and len(body.batched_positions) == 8  # room for 8
+        assert np.allclose(body.batched_positions[2:], PARKED)
         fleet.on_alive("v02", False, now=1.0)
         scene.update(fleet, 1.0, trails=False)  # at once, not at the next trail tick
         assert scene.ids == ["v01"] and scene.lost_ids == ["v02"]
-        assert len(scene._body.batched_positions) == 1
-        assert np.allclose(scene._lost.batched_positions, [[1.04, 0.0, 1.5]], atol=1e-5)
-        assert tuple(scene._lost.batched_colors[0]) == st.LOST_COLOR
+        assert np.allclose(body.batched_positions[1:], PARKED)  # v02 left the live mesh
+        lost = scene._lost
+        assert np.allclose(lost.batched_positions[0], [1.04, 0.0, 1.5], atol=1e-5)
+        assert tuple(lost.batched_colors[0]) == st.LOST_COLOR
         assert scene._labels["v02"].text == "v02 LOST" and scene._labels["v01"].text == "v01"
         trail_pts = np.asarray(scene._trail.points)
         assert not np.any(np.isclose(trail_pts[..., 0], 1.04))  # v02's trail is gone
-        fleet.on_alive("v01", False, now=1.2)  # every vehicle lost: no live mesh, no trail
+        fleet.on_alive("v01", False, now=1.2)  # every vehicle lost: the live mesh all parked
         scene.update(fleet, 1.2)
-        assert scene.ids == [] and scene._body is None and scene._trail is None
+        assert scene.ids == [] and scene._trail is None
+        assert np.allclose(body.batched_positions, PARKED)
         assert scene.lost_ids == ["v01", "v02"]
         fleet.on_alive("v02", True, now=2.0)
         scene.update(fleet, 2.0)
@@ -356,7 +362,28 @@ def test_scene_draws_a_lost_vehicle_as_a_labelled_marker_and_back():
         fleet.on_truth("v02", truth(seq=0, x=2.0, z=0.0), now=2.1)
         scene.update(fleet, 2.1)
         assert scene.ids == ["v02"] and scene._labels["v02"].text == "v02"
-        assert np.allclose(scene._body.batched_positions, [[2.0, 0.0, 0.0]])
-        assert tuple(scene._body.batched_colors[0]) == st.phase_color("idle")
+        assert np.allclose(body.batched_positions[0], [2.0, 0.0, 0.0])
+        assert tuple(body.batched_colors[0]) == st.phase_color("idle")
+        # the same nodes all along
+        assert scene._body is body and scene._ghost is ghost and scene._lost is lost
     finally:
         server.stop()
+
+
+def test_a_click_is_picked_from_its_ray_nearest_the_camera():
+    """Server-side picking (dashboard.scene.pick): the vehicle nearest the ray within reach."""
+    from dashboard.scene import CAMERA_POSITION, pick
+
+    ids = ["v01", "v02", "v03"]
+    pos = np.array([[0.0, 0.0, 1.0], [2.0, 0.0, 1.0], [4.0, 0.0, 1.0]])
+    cam = np.array(CAMERA_POSITION)
+    for i, vid in enumerate(ids):
+        assert pick(cam, pos[i] - cam, ids, pos) == vid
+    near = pos[0] + np.array([0.0, 0.0, 0.5])  # half a metre above v01: still v01
+    assert pick(cam, near - cam, ids, pos) == "v01"
+    assert pick(cam, np.array([-3.0, 4.0, 0.0]) - cam, ids, pos) is None  # empty floor
+    # two on one line of sight: the nearer to the camera
+    o = np.array([-10.0, 0.0, 1.0])
+    assert pick(o, (1.0, 0.0, 0.0), ids, pos) == "v01"
+    assert pick(o, (-1.0, 0.0, 0.0), ids, pos) is None  # behind the camera
+    assert pick(o, (1.0, 0.0, 0.0), [], np.zeros((0, 3))) is None

@@ -14,7 +14,7 @@ import time
 import jsonschema
 import msgspec
 import pytest
-from live_helpers import ROOT, ArenaUp, wait_for
+from live_helpers import ROOT, ArenaUp, free_port, wait_for
 from mcap.reader import make_reader
 
 from arena.launcher import ARENA
@@ -208,3 +208,87 @@ def test_replay_refuses_a_foreign_or_cut_file_in_one_line(tmp_path):
         assert done.returncode == 2
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and what in lines[0], done.stderr
+
+
+def _synthetic(path, seconds: float = 30.0, rate: float = 30.0):
+    """A recording of v01's telemetry only: ``seconds`` of it at ``rate`` Hz, t = seq / rate."""
+    log = fl.FlightLog(path)
+    t0 = 1_700_000_000 * 10**9
+    log.write("arena/fma/liveliness", fl.Liveliness("arena/fma/alive/vehicle/v01", True), t0)
+    for k in range(int(seconds * rate)):
+        m = msgspec.structs.replace(TEL, seq=k, t=k / rate, cmd_age=0.01)
+        log.write("arena/fma/vehicle/v01/telemetry", m, t0 + int(k / rate * 1e9))
+    log.close()
+
+
+@pytest.mark.live
+def test_the_replay_bar_controls_pause_seek_and_rate(tmp_path):
+    """What the dashboard's replay bar sends (ReplayControl) moves the replay: its state says so
+    and its telemetry follows."""
+    from live_helpers import LiveArena
+
+    from channels import keys
+    from channels import session as zs
+
+    f = tmp_path / "syn.mcap"
+    _synthetic(f)
+    arena = LiveArena(tmp_path)
+    try:
+        arena.start_router()
+        arena.start(
+            "replay", "replay", str(f), "--loop", "--connect", arena.endpoint, connect=False
+        )
+        s = zs.open_session(connect=[arena.endpoint], credential=arena.credential("operator"))
+        states, tels = [], []
+        subs = [
+            s.declare_subscriber(
+                keys.replay("replay-fma", "state"),
+                lambda x: states.append(msg.decode(x.payload.to_bytes(), msg.ReplayState)),
+            ),
+            s.declare_subscriber(
+                keys.telemetry("replay-fma", "v01"),
+                lambda x: tels.append(msg.decode(x.payload.to_bytes(), msg.Telemetry)),
+            ),
+        ]
+
+        def send(action, value=0.0):
+            s.put(
+                keys.replay("replay-fma", "control"), msg.encode(msg.ReplayControl(action, value))
+            )
+
+        wait_for(lambda: states and tels, 30, "the replay's state and telemetry" + arena.logs())
+        assert states[-1].duration == pytest.approx(30.0 - 1 / 30.0, abs=0.05)
+        send("pause")
+        wait_for(lambda: states[-1].paused, 10, "paused")
+        t_paused, n = states[-1].t, len(tels)
+        wait_for(lambda: len(states) > 3 and states[-1].paused, 10, "more states")
+        assert states[-1].t == pytest.approx(t_paused, abs=1e-6) and len(tels) <= n + 1
+        send("seek", 20.0)
+        send("rate", 4.0)
+        send("play")
+        wait_for(lambda: not states[-1].paused and states[-1].rate == 4.0, 10, "playing at 4x")
+        wait_for(lambda: tels and tels[-1].t >= 20.0, 10, "telemetry from 20 s on")
+        t1, w1 = states[-1].t, time.monotonic()
+        wait_for(lambda: states[-1].t > t1 + 2.0, 10, "4x")
+        rate = (states[-1].t - t1) / (time.monotonic() - w1)
+        assert 2.5 < rate < 5.0, rate  # about 4 recording seconds per second
+        # the dashboard on the replay arena: its replay bar follows the state and its buttons
+        # send the controls
+        from dashboard.app import Dashboard
+
+        dash = Dashboard(arena.session_as("operator"), "replay-fma", port=free_port()).start()
+        try:
+            assert dash.panels.replay_bar is not None
+            wait_for(lambda: dash.replay_state is not None, 10, "the dashboard hears the replay")
+            wait_for(lambda: dash.panels.replay_time.value > 0.0, 10, "the bar moves")
+            assert dash.panels.replay_time.max == pytest.approx(states[-1].duration, abs=0.1)
+            dash.replay_control("pause")
+            wait_for(lambda: dash.replay_state.paused, 10, "paused from the dashboard")
+            wait_for(lambda: "paused" in dash.panels.replay_info.content, 10, "bar says paused")
+        finally:
+            dash.stop()
+        for sub in subs:
+            sub.undeclare()
+        s.close()
+    finally:
+        arena.close()
