@@ -3,11 +3,11 @@
 It subscribes to every vehicle's telemetry, commands and state updates, the vehicle processes'
 truth batches, the mocap service's batches, the fault events and the liveliness tokens,
 and writes them as they come into one MCAP file (channels.flight_log), with a
-``foxglove.PoseInFrame`` channel per vehicle drawn from its true pose (at most POSE_RATE Hz).
+``foxglove.PoseInFrame`` channel per vehicle drawn from its true pose (POSE_RATE, 20 Hz; the truth batches keep all 200 Hz).
 
-- Zenoh's threads only queue (key, payload, arrival time); the main loop decodes and writes, so a
-  slow disk never holds a subscriber. Payloads that do not decode are counted as rejected,
-  never written.
+- Zenoh's threads only queue the samples, in FIFO handlers (no Python callback, so no waiting
+  for the interpreter lock on Zenoh's side); the main loop takes them, decodes and writes.
+  Payloads that do not decode are counted as rejected, never written.
 - Log time is the capture time the message carries (a vehicle's own clock, the mocap service's,
   a command's send time), mapped onto the wall clock by its offset at the first message of that
   clock (re-anchored if the clock restarts); a message without a stamp is logged at arrival.
@@ -36,9 +36,10 @@ from channels import faults, keys
 from channels import flight_log as fl
 from channels import messages as msg
 from channels import session as zs
-from channels.runtime import SignalStop, undeclare_quietly
+from channels.runtime import SignalStop, realtime, rt_priority, undeclare_quietly
 
-POSE_RATE = 50.0  # Hz of the per-vehicle pose channel
+POSE_RATE = 20.0  # Hz of the per-vehicle pose channel (the truth batches keep all 200)
+QUEUE = 65536  # samples each subscription holds while the main loop writes (seconds of traffic)
 REANCHOR = 1.0  # s: a stamp this far from its clock's mapping is a restarted clock
 
 
@@ -76,6 +77,11 @@ KINDS = {
     "cmd": msg.Command,
     "update": msg.StateUpdate,
 }
+# plain typed decoders: a recording keeps a non-finite value as it came (flight_log writes it as
+# a string), where channels.messages.decode would refuse the message before anything applies it
+_DECODERS = {k: msgspec.msgpack.Decoder(t) for k, t in KINDS.items()}
+_TRUTH = msgspec.msgpack.Decoder(msg.TruthBatch)
+_MOCAP = msgspec.msgpack.Decoder(msg.MocapBatch)
 
 
 class Recorder:
@@ -84,7 +90,6 @@ class Recorder:
         self.only = set(vehicles) if vehicles else None
         self.log = fl.FlightLog(path)
         self.stats = Stats()
-        self.queue: collections.deque = collections.deque()
         self.clocks: dict[tuple, Clock] = collections.defaultdict(Clock)
         self.t_pose: dict[str, int] = {}
         self.t_start = time.monotonic()
@@ -97,24 +102,20 @@ class Recorder:
         for vid in ids:
             exprs += [keys.telemetry(arena, vid), keys.cmd(arena, vid), keys.update(arena, vid)]
         exprs.append(keys.fault(arena, keys.WILD, keys.WILD))
-        self.subs = [zs.callback_subscriber(session, e, self._arrived) for e in exprs]
+        self.subs = [zs.queue_subscriber(session, e, QUEUE) for e in exprs]
         self.alive = zs.liveliness_subscriber(session, keys.alive(arena, keys.WILD, keys.WILD))
-
-    def _arrived(self, sample: zenoh.Sample) -> None:  # Zenoh's thread: queue, nothing else
-        if self.closing:
-            return
-        self.queue.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
     def drain(self, liveliness: bool = True) -> int:
         """Write every queued sample and liveliness change; how many there were."""
         n = 0
-        while True:
-            try:
-                key, payload, arrival = self.queue.popleft()
-            except IndexError:
-                break
-            self._write(key, payload, arrival)
-            n += 1
+        for sub in self.subs:
+            arrival = time.time_ns()
+            for _ in range(QUEUE):
+                sample = sub.try_recv()
+                if sample is None:
+                    break
+                self._write(str(sample.key_expr), sample.payload.to_bytes(), arrival)
+                n += 1
         while liveliness and (s := self.alive.try_recv()) is not None:
             alive = s.kind == zenoh.SampleKind.PUT
             topic = f"{keys.arena_root(self.arena)}/liveliness"
@@ -130,7 +131,7 @@ class Recorder:
         try:
             if len(parts) >= 4 and parts[2] == "vehicle":
                 vid, leaf = parts[3], parts[4]
-                m = msg.decode(payload, KINDS[leaf])
+                m = _DECODERS[leaf].decode(payload)
                 if isinstance(m, msg.Command | msg.StateUpdate):
                     m = msgspec.structs.replace(m, lease=0)  # the owner's secret stays out
                 self.stats.seq(key, m.seq)
@@ -141,12 +142,12 @@ class Recorder:
                 else:
                     log_ns = arrival
             elif len(parts) >= 5 and parts[2] == "batch" and parts[4] == "truth":
-                m = msg.decode(payload, msg.TruthBatch)
+                m = _TRUTH.decode(payload)
                 self.stats.seq(key, m.seq)
                 log_ns = self.clocks["vehicles", parts[3]].log_ns(int(m.t * 1e9), arrival)
                 self._poses(m, log_ns)
             elif len(parts) >= 5 and parts[2] == "batch":
-                m = msg.decode(payload, msg.MocapBatch)
+                m = _MOCAP.decode(payload)
                 log_ns = self.clocks["mocap", ""].log_ns(int(m.t * 1e9), arrival)
                 if self.only is not None:
                     keep = [i for i, v in enumerate(m.ids) if v in self.only]
@@ -226,7 +227,12 @@ def run(
     credential=None,
     log=sys.stderr,
 ) -> int:
-    """Record until SIGINT/SIGTERM (or ``duration`` s); print what was written."""
+    """Record until SIGINT/SIGTERM (or ``duration`` s); print what was written.
+
+    It runs at the real-time priority of the arena's other Zenoh threads (below the vehicles'
+    800 Hz loops), as the mocap service does: a recorder at the default priority gets only what
+    the fleet leaves over, and its subscriptions fall behind and lose messages."""
+    realtime(rt_priority() // 2)
     session = zs.open_session(connect=connect, credential=credential)
     rec = Recorder(session, arena, path, vehicles)
     stop = SignalStop()

@@ -124,7 +124,7 @@ def json_schema(kind: type) -> dict[str, Any]:
 
 def _finite_only(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
-        return "NaN" if math.isnan(x) else ("Infinity" if x > 0 else "-Infinity")
+        return _name(x)
     if isinstance(x, dict):
         return {k: _finite_only(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
@@ -132,12 +132,37 @@ def _finite_only(x: Any) -> Any:
     return x
 
 
+_FLOAT_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
+def _float_fields(kind: type) -> tuple[str, ...]:
+    names = _FLOAT_FIELDS.get(kind)
+    if names is None:
+        names = _FLOAT_FIELDS[kind] = tuple(
+            f.name for f in msgspec.structs.fields(kind) if f.type is float
+        )
+    return names
+
+
+def _name(x: float) -> str:
+    return "NaN" if math.isnan(x) else ("Infinity" if x > 0 else "-Infinity")
+
+
 def encode(m: msgspec.Struct) -> bytes:
     """One message as recorded: msgspec's JSON, non-finite floats as strings."""
     data = msgspec.json.encode(m)
-    if b"null" not in data:  # the common case: every float finite
+    if b"null" not in data:  # the common case: every float finite (msgspec writes NaN as null)
         return data
-    return msgspec.json.encode(_finite_only(msgspec.to_builtins(m)))
+    # the usual non-finite ones are top-level (an age of inf, a latency of NaN): patch those
+    d = msgspec.to_builtins(m)
+    for name in _float_fields(type(m)):
+        v = getattr(m, name)
+        if not math.isfinite(v):
+            d[name] = _name(v)
+    out = msgspec.json.encode(d)
+    if b"null" not in out:
+        return out
+    return msgspec.json.encode(_finite_only(d))  # deeper down (a batch row, a transition)
 
 
 def _restore(x: Any) -> Any:
