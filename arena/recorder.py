@@ -3,7 +3,8 @@
 It subscribes to every vehicle's telemetry, commands and state updates, the vehicle processes'
 truth batches, the mocap service's batches, the fault events and the liveliness tokens,
 and writes them as they come into one MCAP file (channels.flight_log), with a
-``foxglove.PoseInFrame`` channel per vehicle drawn from its true pose (POSE_RATE, 20 Hz; the truth batches keep all 200 Hz).
+``foxglove.PoseInFrame`` channel per vehicle drawn from its true pose at POSE_RATE (20 Hz; the
+truth batches keep all 200 Hz).
 
 - Zenoh's threads only queue the samples, in FIFO handlers (no Python callback, so no waiting
   for the interpreter lock on Zenoh's side); the main loop takes them, decodes and writes.
