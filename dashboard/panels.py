@@ -344,7 +344,7 @@ class Panels:
         if self.replay_bar is None or s is None:
             return
         if abs(self.replay_time.max - s.duration) > 0.05:
-            self.replay_time.max = max(s.duration, 0.1)
+            self.replay_time.max = round(max(s.duration, 0.1), 1)
         self._replay_set_t = round(s.t, 1)
         self.replay_time.value = self._replay_set_t
         state = "paused" if s.paused else f"playing at {s.rate:g}x"
