@@ -246,8 +246,8 @@ def run(
             if duration and time.monotonic() - t0 >= duration:
                 break
     finally:
+        rec.close()  # the file first: a second SIGTERM then only sets the flag again
         stop.restore()
-        rec.close()
         session.close()
         print(rec.report(), file=log, flush=True)
     return 0

@@ -466,9 +466,11 @@ def run(
             if duration and t >= duration:
                 break
     finally:
-        stop.restore()
+        # what the learners identified first, while a second SIGTERM (the supervisor's) still
+        # only sets the flag: the default handler would kill the process mid-write
         if vp.memory is not None:
             vp.memory.save(force=True)
+        stop.restore()
         vp.close()
         session.close()
         n = max(vp.steps, 1)

@@ -33,7 +33,10 @@ CAMERA_POSITION = (ARENA_MIN[0] - 4.5, ARENA_MIN[1] - 7.5, 7.0)
 CAMERA_LOOK_AT = (0.0, 0.0, 2.5)
 CAMERA_FOV_DEG = 75.0  # viser's default vertical field of view
 DRAW_SCALE = 2.5  # draw vehicles larger than life (x2.5) so they read in a 10 m room
-PICK_RADIUS = 0.6  # m: a click's ray passing this close to a vehicle picks it (drawn size ~0.5)
+# m: a click's ray passing this close to a vehicle picks it. Drawn x2.5, a vehicle reaches
+# 2.5 (ARM + ROTOR_R) = 0.68 m from its centre, and a click between its arms, which the mesh's own
+# raycast misses, must still pick it
+PICK_RADIUS = 0.8
 PARKED = (0.0, 0.0, -100.0)  # where a mesh's unused instances wait, out of sight
 MIN_CAPACITY = 8
 

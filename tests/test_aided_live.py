@@ -53,7 +53,9 @@ def test_aided_fleet_lands_softly_and_remembers(tmp_path):
     finally:
         up.stop()
     assert up.proc.returncode == 130 or up.proc.returncode == 0, "".join(up.lines[-20:])
-    kept = json.loads((tmp_path / "learnt" / "fma" / "v02.json").read_text())
+    kept_file = tmp_path / "learnt" / "fma" / "v02.json"
+    assert kept_file.exists(), "".join(up.lines[-40:])
+    kept = json.loads(kept_file.read_text())
     assert kept["n_learnt"] > 20 and kept["kd_hat"] > 0.0
 
 

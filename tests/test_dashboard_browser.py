@@ -5,7 +5,7 @@ process of its own on a free loopback port, as `arena up --vehicles 2 --mission 
 them; `arena dashboard --connect ... --port Q` serves the page; Playwright drives Debian's
 chromium. The test
 
-1. selects v02 from the vehicle list,
+1. selects v01 by clicking it in the 3D scene, then v02 from the vehicle list,
 2. kills v02 from the page: its liveliness token goes (seen by the test's own liveliness
    subscriber) and the page's fleet row and banner say it is lost, not its last phase,
 3. clicks "Occlude" for v01: v01's own telemetry (the test's Zenoh subscriber) shows it in the
@@ -289,18 +289,16 @@ def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
                 dismiss_webgl_notice(page)
                 mark("page shows the fleet")
 
-                # 1. select v02 from the vehicle list (see the module docstring on scene clicks)
+                # 1. select v01 by clicking it in the 3D scene, then v02 from the vehicle list
+                v = watcher.tel["v01"]
+                page.mouse.click(*screen_point(page, (v.x, v.y, v.z)))
+                wait_dom(page, '#arena-vehicle-info[data-selected="v01"]', "v01 clicked")
+                mark("selected v01 by a click in the scene")
                 page.get_by_label("Vehicle", exact=True).click()
                 page.get_by_role("option", name="v02", exact=True).click()
                 wait_dom(page, '#arena-vehicle-info[data-selected="v02"]', "v02 selected")
                 mark("selected v02 from the list")
                 wait_text(page, "arena-vehicle-info", "firmware paper")  # its profile
-
-                # 1b. select v01 by clicking it in the 3D scene
-                v = watcher.tel["v01"]
-                page.mouse.click(*screen_point(page, (v.x, v.y, v.z)))
-                wait_dom(page, '#arena-vehicle-info[data-selected="v01"]', "v01 clicked")
-                mark("selected v01 by a click in the scene")
 
                 # 2. kill v02: its token goes, and the page says it is lost
                 click(page, "v02", "Kill")
