@@ -32,6 +32,19 @@ def propagate(fw, fp, lx: float, ly: float, lz: float, c: float, gyro) -> None:
     d[R_VX] = c * math.sin(fw.theta_hat) * dt  # (20)
     d[R_VY] = -c * math.sin(fw.phi_hat) * dt  # (20), y analogue from (16)
     d[R_VZ] = (c * math.cos(fw.theta_hat) * math.cos(fw.phi_hat) - fp.g) * dt
+    integrate(fw, dt)
+    if fw.pos_hat[2] < 0.0:  # the floor is known: the estimate does not sink through it
+        fw.pos_hat[2] = 0.0
+        fw.v_hat[2] = max(fw.v_hat[2], 0.0)
+
+    rates(fw, fp, lx, ly, lz, gyro)
+
+
+@jit
+def integrate(fw, dt: float) -> None:
+    """(19)-(20): add the ring row at the head (its angle and speed increments filled in, the
+    position increments from the speed estimate here) to the estimate, and move the head on."""
+    d = fw.ring[fw.ring_head]
     cps, sps = math.cos(fw.psi_hat), math.sin(fw.psi_hat)
     d[R_X] = (cps * fw.v_hat[0] - sps * fw.v_hat[1]) * dt
     d[R_Y] = (sps * fw.v_hat[0] + cps * fw.v_hat[1]) * dt
@@ -45,14 +58,9 @@ def propagate(fw, fp, lx: float, ly: float, lz: float, c: float, gyro) -> None:
     fw.pos_hat[0] += d[R_X]
     fw.pos_hat[1] += d[R_Y]
     fw.pos_hat[2] += d[R_Z]
-    if fw.pos_hat[2] < 0.0:  # the floor is known: the estimate does not sink through it
-        fw.pos_hat[2] = 0.0
-        fw.v_hat[2] = max(fw.v_hat[2], 0.0)
     fw.ring_head = (fw.ring_head + 1) % RING
     if fw.ring_count < RING:
         fw.ring_count += 1
-
-    rates(fw, fp, lx, ly, lz, gyro)
 
 
 @jit

@@ -266,37 +266,14 @@ def receive_update(
 
 @jit
 def step(fw, fp, gyro, accel, t: float) -> None:
-    """One onboard step at time t with this step's gyro (3,) and accelerometer (3,) samples; the
-    paper profile ignores the accelerometer."""
-    if fp.profile == AIDED:
-        _step_aided(fw, fp, gyro, accel, t)
-        return
-    supervise(fw, fp, t)
-    ph = fw.phase
-    if ph == OFFBOARD:
-        fw.rate_cmd[0] = fw.cmd_p
-        fw.rate_cmd[1] = fw.cmd_q
-        fw.rate_cmd[2] = fw.cmd_r
-        rate_loop(fw, fp, fw.cmd_c, fw.cmd_p, fw.cmd_q, fw.cmd_r)
-    elif ph == EMERGENCY_HOVER or ph == CRASH_LANDING:
-        p_c, q_c = lateral_rate_commands(fw, fp)
-        r_c = yaw_rate_command(fw, fp)
-        c = collective_thrust(fw, fp, fp.crash_accel if ph == CRASH_LANDING else 0.0)
-        fw.rate_cmd[0] = p_c
-        fw.rate_cmd[1] = q_c
-        fw.rate_cmd[2] = r_c
-        rate_loop(fw, fp, c, p_c, q_c, r_c)
-    else:  # IDLE, MOTORS_OFF
-        motors_off(fw)
-    propagate(fw, fp, fw.l_model[0], fw.l_model[1], fw.l_model[2], fw.c_model, gyro)
-    accumulate(fw, fp, gyro, t)
+    """One onboard step at time t with this step's gyro (3,) and accelerometer (3,) samples.
 
-
-@jit
-def _step_aided(fw, fp, gyro, accel, t: float) -> None:
-    """The aided profile's step: the same order, with the accelerometer in the estimate
-    (vehicle.observer), the learnt rate offsets compensated in the emergency rate commands, the
-    collective on the vertical loop (vehicle.vertical) and the touchdown detector."""
+    The paper profile ignores the accelerometer. The aided one keeps the order and differs in
+    three places: the learnt and observed rate offsets compensated in the emergency rate
+    commands, the collective on the vertical loop (vehicle.vertical), and the accelerometer in
+    the estimate (vehicle.observer), with the learner's sums and the touchdown detector after it.
+    """
+    aided = fp.profile == AIDED
     supervise(fw, fp, t)
     ph = fw.phase
     if ph == OFFBOARD:
@@ -306,22 +283,29 @@ def _step_aided(fw, fp, gyro, accel, t: float) -> None:
         rate_loop(fw, fp, fw.cmd_c, fw.cmd_p, fw.cmd_q, fw.cmd_r)
     elif ph == EMERGENCY_HOVER or ph == CRASH_LANDING or ph == SOFT_LANDING:
         p_c, q_c = lateral_rate_commands(fw, fp)
-        # the rate loop holds rate_hat, which runs ahead of the true rate by the offsets
-        p_c += fw.rate_off[0] + fw.obs_d[0]
-        q_c += fw.rate_off[1] + fw.obs_d[1]
+        if aided:
+            # the rate loop holds rate_hat, which runs ahead of the true rate by the offsets
+            p_c += fw.rate_off[0] + fw.obs_d[0]
+            q_c += fw.rate_off[1] + fw.obs_d[1]
+            c = vertical.collective(fw, fp, ph, accel)
+        else:
+            c = collective_thrust(fw, fp, fp.crash_accel if ph == CRASH_LANDING else 0.0)
         r_c = yaw_rate_command(fw, fp)
-        c = vertical.collective(fw, fp, ph, accel)
         fw.rate_cmd[0] = p_c
         fw.rate_cmd[1] = q_c
         fw.rate_cmd[2] = r_c
         rate_loop(fw, fp, c, p_c, q_c, r_c)
     else:  # IDLE, MOTORS_OFF
         motors_off(fw)
-    observer.propagate(fw, fp, fw.l_model[0], fw.l_model[1], fw.l_model[2], gyro, accel, t)
+    if aided:
+        observer.propagate(fw, fp, fw.l_model[0], fw.l_model[1], fw.l_model[2], gyro, accel, t)
+    else:
+        propagate(fw, fp, fw.l_model[0], fw.l_model[1], fw.l_model[2], fw.c_model, gyro)
     accumulate(fw, fp, gyro, t)
-    if fp.learning:
-        learner.accumulate(fw, accel)
-    landing.observe(fw, fp, accel, gyro, t)
+    if aided:
+        if fp.learning:
+            learner.accumulate(fw, accel)
+        landing.observe(fw, fp, accel, gyro, t)
 
 
 def transitions(fw_row) -> list[tuple[float, int, int, int]]:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 
-from vehicle.estimator import R_PHI, R_PSI, R_THETA, R_VX, R_VY, R_VZ, R_X, R_Y, R_Z, RING, rates
+from vehicle.estimator import R_PHI, R_PSI, R_THETA, R_VX, R_VY, R_VZ, integrate, rates
 from vehicle.jit import jit
 
 MIN_DRAG = 0.05  # 1/s: below this the drag tells nothing of the speed, and the observer is off
@@ -88,23 +88,8 @@ def propagate(fw, fp, lx: float, ly: float, lz: float, gyro, accel, t: float) ->
     d[R_VX] = avx * dt
     d[R_VY] = avy * dt
     d[R_VZ] = avz * dt
-    cps, sps = math.cos(fw.psi_hat), math.sin(fw.psi_hat)
-    d[R_X] = (cps * vx - sps * vy) * dt
-    d[R_Y] = (sps * vx + cps * vy) * dt
-    d[R_Z] = vz * dt
-    fw.phi_hat += d[R_PHI]
-    fw.theta_hat += d[R_THETA]
-    fw.psi_hat += d[R_PSI]
-    fw.v_hat[0] += d[R_VX]
-    fw.v_hat[1] += d[R_VY]
-    fw.v_hat[2] += d[R_VZ]
-    fw.pos_hat[0] += d[R_X]
-    fw.pos_hat[1] += d[R_Y]
-    fw.pos_hat[2] += d[R_Z]
+    integrate(fw, dt)
     # the floor bounds the height; the speed is measured, so it is not clamped (a touchdown
     # detector must see the descent the height estimate may already have ended)
     fw.pos_hat[2] = max(fw.pos_hat[2], 0.0)
-    fw.ring_head = (fw.ring_head + 1) % RING
-    if fw.ring_count < RING:
-        fw.ring_count += 1
     rates(fw, fp, lx, ly, lz, gyro)

@@ -107,23 +107,16 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
     Semi-implicit Euler for translation and the exact exponential map for attitude: at 800 Hz the
     integration error is far below the model errors studied here.
     """
-    v0x, v0y, v0z = s.vel[0], s.vel[1], s.vel[2]
+    v0 = (s.vel[0], s.vel[1], s.vel[2])  # the accelerometer measures the step's change
     qw, qx, qy, qz = s.quat[0], s.quat[1], s.quat[2], s.quat[3]
+    # R^IB from the quaternion: body z axis b3 = R e3, and body x, y axes for drag
+    R = _rotation(qw, qx, qy, qz)
     if s.caught:
         _fall_from_net(s, p, t, dt)
         _sample_gyro(s, p, dt)
-        _sample_accel(s, p, qw, qx, qy, qz, v0x, v0y, v0z, dt)
+        _sample_accel(s, p, R, v0, dt)
         return
-    # body z axis b3 = R e3, and body x, y axes for drag
-    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-    r10 = 2.0 * (qx * qy + qw * qz)
-    r20 = 2.0 * (qx * qz - qw * qy)
-    r01 = 2.0 * (qx * qy - qw * qz)
-    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-    r21 = 2.0 * (qy * qz + qw * qx)
-    r02 = 2.0 * (qx * qz + qw * qy)
-    r12 = 2.0 * (qy * qz - qw * qx)
-    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    r00, r10, r20, r01, r11, r21, r02, r12, r22 = R
     ax_ = s.vel[0] - p.wind[0]
     ay_ = s.vel[1] - p.wind[1]
     az_ = s.vel[2] - p.wind[2]
@@ -174,7 +167,7 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
         if acc_z <= 0.0:
             _rest(s)
             _sample_gyro(s, p, dt)
-            _sample_accel(s, p, qw, qx, qy, qz, v0x, v0y, v0z, dt)
+            _sample_accel(s, p, R, v0, dt)
             return
         s.on_floor = False
         s.impacted = False  # lift-off: the next touchdown is a new impact
@@ -218,7 +211,7 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
     if s.pos[2] <= 0.0:
         _floor(s, t, dt)
     _sample_gyro(s, p, dt)
-    _sample_accel(s, p, qw, qx, qy, qz, v0x, v0y, v0z, dt)
+    _sample_accel(s, p, R, v0, dt)
 
 
 @jit
@@ -295,26 +288,34 @@ def _rest(s) -> None:
 
 
 @jit
-def _sample_accel(s, p, qw, qx, qy, qz, v0x, v0y, v0z, dt: float) -> None:
+def _rotation(qw: float, qx: float, qy: float, qz: float):
+    """The elements (r00, r10, r20, r01, r11, r21, r02, r12, r22) of R^IB for a unit quaternion."""
+    return (
+        1.0 - 2.0 * (qy * qy + qz * qz),
+        2.0 * (qx * qy + qw * qz),
+        2.0 * (qx * qz - qw * qy),
+        2.0 * (qx * qy - qw * qz),
+        1.0 - 2.0 * (qx * qx + qz * qz),
+        2.0 * (qy * qz + qw * qx),
+        2.0 * (qx * qz + qw * qy),
+        2.0 * (qy * qz - qw * qx),
+        1.0 - 2.0 * (qx * qx + qy * qy),
+    )
+
+
+@jit
+def _sample_accel(s, p, R, v0, dt: float) -> None:
     """Accelerometer output = specific force in the body frame, R^T (x'' - g^I), over this step
     (the change of velocity, so a floor impact shows as the spike it is), plus a constant bias
     and white noise of density accel_noise (its own stream, so the gyro's draws do not move).
 
     In flight its body-z component is thrust / mass and its x-y components are the rotor drag;
     at rest on the floor it reads g along the vertical; in free fall, zero."""
-    sx = (s.vel[0] - v0x) / dt
-    sy = (s.vel[1] - v0y) / dt
-    sz = (s.vel[2] - v0z) / dt + p.g
+    sx = (s.vel[0] - v0[0]) / dt
+    sy = (s.vel[1] - v0[1]) / dt
+    sz = (s.vel[2] - v0[2]) / dt + p.g
     # R^T s with R from the attitude the step started with
-    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
-    r10 = 2.0 * (qx * qy + qw * qz)
-    r20 = 2.0 * (qx * qz - qw * qy)
-    r01 = 2.0 * (qx * qy - qw * qz)
-    r11 = 1.0 - 2.0 * (qx * qx + qz * qz)
-    r21 = 2.0 * (qy * qz + qw * qx)
-    r02 = 2.0 * (qx * qz + qw * qy)
-    r12 = 2.0 * (qy * qz - qw * qx)
-    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    r00, r10, r20, r01, r11, r21, r02, r12, r22 = R
     s.accel[0] = r00 * sx + r10 * sy + r20 * sz + p.accel_bias[0]
     s.accel[1] = r01 * sx + r11 * sy + r21 * sz + p.accel_bias[1]
     s.accel[2] = r02 * sx + r12 * sy + r22 * sz + p.accel_bias[2]

@@ -258,6 +258,4 @@ def run(
     flight = rec if record else None
     if record:
         rec = np.ascontiguousarray(rec[:, :: REC_EVERY // RECORD_EVERY])
-    r = Result(c, trials, b, rec, REC_EVERY, time.perf_counter() - t0)
-    r.flight = flight
-    return r
+    return Result(c, trials, b, rec, REC_EVERY, time.perf_counter() - t0, flight)
