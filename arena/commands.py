@@ -362,7 +362,6 @@ def fleet_status(session, arena: str, listen_s: float = 0.3) -> list[dict]:
     from channels import messages as msg
 
     sub = session.declare_subscriber(keys.telemetry(arena, "*"), zenoh.handlers.RingChannel(4096))
-    t_end = time.monotonic() + listen_s
     ids = set()
     for rep in session.liveliness().get(keys.alive(arena, "vehicle", "*"), timeout=1.0):
         if rep.ok is not None:
@@ -371,6 +370,8 @@ def fleet_status(session, arena: str, listen_s: float = 0.3) -> list[dict]:
             except ValueError:
                 continue
             ids.add(vid)
+    # from the liveliness answer on, which can take longer than listen_s on a loaded host
+    t_end = time.monotonic() + listen_s
     latest: dict[str, msg.Telemetry] = {}
     while True:
         while (s := sub.try_recv()) is not None:
@@ -406,10 +407,19 @@ def shown_owner(t) -> str:
     return f"{t.owner}#{t.lease_epoch}" if t.owner else "-"
 
 
+def late_fraction(t) -> float:
+    """The share of its process's 800 Hz steps that ran late since it started, 0..1."""
+    return t.late_steps / t.steps if t.steps > 0 else 0.0
+
+
+def _fmt_ms(v: float) -> str:
+    return f"{v:.2f}" if math.isfinite(v) else "-"
+
+
 def format_status(rows: list[dict]) -> str:
     head = (
         f"{'id':<10} {'phase':<16} {'reason':<16} {'owner':<12} {'firmware':<9} {'cmd age':>9} "
-        f"{'upd age':>9}  position"
+        f"{'upd age':>9} {'late':>7} {'cmd ms':>7}  position"
     )
     lines = [head]
     for r in rows:
@@ -419,7 +429,8 @@ def format_status(rows: list[dict]) -> str:
             continue
         lines.append(
             f"{r['id']:<10} {t.phase:<16} {shown_reason(t.reason):<16} {shown_owner(t):<12} "
-            f"{t.firmware:<9} {_fmt_age(t.cmd_age):>9} {_fmt_age(t.update_age):>9}  "
+            f"{t.firmware:<9} {_fmt_age(t.cmd_age):>9} {_fmt_age(t.update_age):>9} "
+            f"{100.0 * late_fraction(t):>6.2f}% {_fmt_ms(t.cmd_latency_ms):>7}  "
             f"({t.x:+.2f}, {t.y:+.2f}, {t.z:+.2f})"
         )
     return "\n".join(lines)
@@ -493,6 +504,8 @@ def cmd_status(args) -> int:
                     firmware=t.firmware,
                     cmd_age=t.cmd_age,
                     update_age=t.update_age,
+                    late_fraction=late_fraction(t),
+                    cmd_latency_ms=t.cmd_latency_ms,
                     x=t.x,
                     y=t.y,
                     z=t.z,

@@ -4,6 +4,11 @@ attitude is taken from the frame, corrected by the calibrated marker-frame misal
 
 After a gap longer than ``mocap_timeout`` the filter restarts and reports the data good again only
 after ``recovery_frames`` frames, so the offboard controller never flies on a stale velocity.
+
+Two frames stamped closer than ``min_frame_dt`` (half the frame interval) update the position
+only: their stamps' difference is then mostly clock jitter (a live mocap service's clock map
+stepping as a quicker truth delivery comes in), and dividing a frame's worth of motion by it
+would read as a velocity many times the vehicle's, enough to judge it out of control.
 """
 
 from __future__ import annotations
@@ -40,7 +45,8 @@ def on_frame(os, op, frame, t_capture: float) -> None:
                 pred = os.pos[i] + os.vel[i] * dt
                 r = frame[i] - pred
                 os.pos[i] = pred + a * r
-                os.vel[i] += b * r / dt
+                if dt >= op.min_frame_dt:
+                    os.vel[i] += b * r / dt
     os.t_frame = t_capture
     # attitude: undo the calibrated misalignment of the marker frame
     mw, mx, my, mz = euler_to_quat(0.0, op.misalign_theta, op.misalign_phi)

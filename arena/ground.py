@@ -73,6 +73,7 @@ class Track:
     vid: str
     index: int
     present: bool = True
+    t_gone: float = -math.inf  # when its token went
     reason: str = ""  # the reason of its last transition, as it reported it
     owner: str = ""  # its owner, as it reported it
     epoch: int = 0  # its lease's epoch, as it reported it
@@ -106,6 +107,7 @@ def commands(gs, ob, op, mission, present, t, cmd, due) -> None:
 
 
 LEASE_RETRY = 0.2  # s between two lease requests to one vehicle
+TOKEN_GRACE = 1.0  # s: telemetry still coming this long after a token went brings it back
 
 
 class Ground:
@@ -198,6 +200,7 @@ class Ground:
         tr = self.tracks.get(vid)
         if tr is not None:
             tr.present = False
+            tr.t_gone = t
             self.present[tr.index] = False
             self.gs["stage"][tr.index], self.gs["t_stage"][tr.index] = stages.WAIT, t
 
@@ -211,8 +214,14 @@ class Ground:
         epoch: int = 0,
         tag: int | None = None,
     ) -> Track:
-        """The vehicle's telemetry arrived at t: what it says of itself (discovered if new)."""
-        tr = self.tracks.get(vid) or self.add(vid, t)
+        """The vehicle's telemetry arrived at t: what it says of itself (discovered if new).
+
+        A vehicle whose token went but whose telemetry still comes TOKEN_GRACE s later is there
+        (its token's return was not heard: a router restart can lose it) and is met afresh, as
+        if its token had come back; telemetry that was merely in flight at its loss is not."""
+        tr = self.tracks.get(vid)
+        if tr is None or (not tr.present and t - tr.t_gone > TOKEN_GRACE):
+            tr = self.add(vid, t)
         if tr.present:
             gs = self.gs[tr.index]
             gs["t_heard"] = t

@@ -183,9 +183,12 @@ def run(
                 for tr in g.by_index:  # the stage machine judged one out of control: say so
                     lost = int(g.gs["losses"][tr.index])
                     if lost > losses.get(tr.vid, 0):
+                        x, y, z = g.ob["pos"][tr.index]
+                        speed = float(np.linalg.norm(g.ob["vel"][tr.index]))
                         print(
                             f"arena offboard {gid}: {tr.vid} out of control (outside the arena "
-                            "volume or too fast): left to its fail-safe, down until powered on",
+                            f"volume or too fast: {speed:.1f} m/s at ({x:+.2f}, {y:+.2f}, "
+                            f"{z:+.2f})): left to its fail-safe, down until powered on",
                             file=log,
                             flush=True,
                         )

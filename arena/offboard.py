@@ -27,6 +27,7 @@ OFFBOARD_PARAMS = RecordSpec(
         Field("recovery_frames", 5, "i8", doc="frames after a gap before mocap is trusted"),
         Field("alpha", 0.5, doc="alpha-beta filter position gain"),
         Field("beta", 0.15, doc="alpha-beta filter velocity gain"),
+        Field("min_frame_dt", 0.0025, doc="s: frames closer than half the 200 Hz interval"),
         Field("kp", (9.0, 9.0, 12.0), shape=(3,), doc="1/s^2"),
         Field("kd", (5.4, 5.4, 6.0), shape=(3,), doc="1/s"),
         Field("ki", (2.0, 2.0, 4.0), shape=(3,), doc="1/s^3"),

@@ -13,7 +13,9 @@ pause, seek and rate on ``…/replay/control``: the dashboard's replay bar.
 
 A campaign recording (trials.mcap) holds truth and the onboard estimate, not telemetry:
 ``--trial N`` replays its trial N, publishing the truth as the vehicle processes' truth batch and
-the estimate and phase as telemetry, so the dashboard draws it like a live vehicle.
+the estimate and phase as telemetry, so the dashboard draws it like a live vehicle. A live
+campaign's recording is the campaign's arena as `arena record` records it: ``--trial N`` replays
+the flight that flew trial N (its parallel lanes with it).
 """
 
 from __future__ import annotations
@@ -89,8 +91,14 @@ class Replay:
         topics = [c.topic for c in summary.channels.values()]
         recorded = sorted({_arena_of(t) for t in topics if _arena_of(t)})
         self.prefix = None
+        self.window: tuple[int, int] | None = None  # a live trial's flight, log time ns
         if trial is not None:
-            want = [a for a in recorded if a.endswith(f"-{trial:05d}")]
+            marker = self._trial(topics, trial)
+            if marker is not None and marker.end_ns > 0:  # a live campaign's: its flight
+                want = [_arena_of(marker.prefix)]
+                self.window = (marker.start_ns, marker.end_ns)
+            else:
+                want = [a for a in recorded if a.endswith(f"-{trial:05d}")]
             if not want:
                 raise UsageError(f"{path}: no trial {trial} in this recording")
             self.prefix = keys.arena_root(want[0])
@@ -111,8 +119,21 @@ class Replay:
     def key(self, topic: str) -> str:
         return keys.arena_root(self.arena) + topic[len(keys.arena_root(self.source)) :]
 
+    def _trial(self, topics: list[str], index: int) -> fl.Trial | None:
+        """The campaign's Trial message of row ``index``, if the recording marks its trials."""
+        marks = [t for t in topics if t.endswith("/trial")]
+        for schema, _, m in self.reader.iter_messages(topics=marks):
+            if schema is not None and schema.name == fl.SCHEMA_PREFIX + "Trial":
+                t = fl.decode(schema.name, m.data)
+                if t.index == index:
+                    return t
+        return None
+
     def span(self) -> tuple[int, float]:
-        """(first log time ns, duration s) of the recording."""
+        """(first log time ns, duration s) of the recording (of a live trial: its flight)."""
+        if self.window is not None:
+            a, b = self.window
+            return a, (b - a) / 1e9
         st = self.reader.get_summary().statistics
         return st.message_start_time, (st.message_end_time - st.message_start_time) / 1e9
 
@@ -120,7 +141,7 @@ class Replay:
         """(log time s from the start, topic, Struct) of the selected messages from ``t_from``,
         in time order."""
         start, _ = self.span()
-        it = self.reader.iter_messages(log_time_order=True, start_time=start + int(t_from * 1e9))
+        it = self.reader.iter_messages(log_time_order=True, starting_at=start + int(t_from * 1e9))
         for schema, channel, m in it:
             if self.prefix is not None and not channel.topic.startswith(self.prefix + "/"):
                 continue

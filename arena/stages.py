@@ -28,11 +28,13 @@ regular controller, since the fail-safe could no longer rely on fresh onboard es
 When its data link is back it takes off again, whether it idles or its own entry gate cut its
 motors on the floor meanwhile (its last update grew older than 2 s).
 
-A commanded vehicle that mocap sees outside the arena volume (closer than ``net_clearance`` to a
-net or the ceiling: a vehicle caught by a net is outside it), or moving faster than its task ever
-asks plus ``speed_margin``, has lost control (LOST): the regular controller evidently does not hold
-it, so the fail-safe takes over. No vehicle is taken off, or taken over in flight, outside the
-volume.
+A vehicle under offboard control that mocap sees outside the arena volume (closer than
+``net_clearance`` to a net or the ceiling: a vehicle caught by a net is outside it), or moving
+faster than its task ever asks plus ``speed_margin``, has lost control (LOST): the regular
+controller evidently does not hold it, so the fail-safe takes over. A vehicle its own fail-safe
+already flies is not judged so: a fall after its entry gate cut the motors is the fail-safe's
+doing, and it takes off again from the floor like any emergency landing. No vehicle is taken
+off, or taken over in flight, outside the volume.
 
 A vehicle met already flying (a restarted ground station) is taken over where it is. After an
 emergency landing, once mocap sees it again, it takes off again. A trial (task TRIAL) flies one
@@ -324,7 +326,7 @@ def supervise(gs, gp, ob, op, mi, t: float) -> None:
     ph = gs.phase
     el = t - gs.t_stage
     ops = gp.task != TRIAL
-    if seen and commanding(st) and st != LOST and lost_control(gp, ob, mi):
+    if seen and ph == OFFBOARD and commanding(st) and st != LOST and lost_control(gp, ob, mi):
         _lose(gs, ob, t)  # the regular controller does not hold it: the fail-safe takes over
         return
     if st == WAIT:
@@ -357,6 +359,7 @@ def supervise(gs, gp, ob, op, mi, t: float) -> None:
             and (ph == IDLE or ph == MOTORS_OFF)
             and z < 0.15
             and el > 1.0
+            and inside(gp, ob)
         ):
             take_off(gs, gp, ob, op, mi, t)  # an emergency landing ended on the floor
     elif st == LANDING:

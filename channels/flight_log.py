@@ -61,7 +61,9 @@ class Estimate(msgspec.Struct, frozen=True, tag="estimate"):
 
 
 class Trial(msgspec.Struct, frozen=True, tag="trial"):
-    """A campaign trial's place in the recording: its row of trials.csv and its topic prefix."""
+    """A campaign trial's place in the recording: its row of trials.csv, its topic prefix and,
+    for a live campaign (whose trials share one arena), its vehicle and the log-time span of its
+    flight."""
 
     index: int
     case: str
@@ -70,6 +72,9 @@ class Trial(msgspec.Struct, frozen=True, tag="trial"):
     variant: str
     profile: str
     prefix: str  # every channel of the trial starts with it (an arena name of its own)
+    vehicle: str = ""  # live: the vehicle that flew it
+    start_ns: int = 0  # live: its flight's log-time span (0, 0: the prefix's whole recording)
+    end_ns: int = 0
 
 
 STRUCTS: dict[str, type] = {
@@ -238,6 +243,20 @@ class FlightLog:
         if cid is None:
             cid = self._channel(topic, SCHEMA_PREFIX + kind.__name__, json_schema(kind))
         self._add(topic, cid, encode(m), log_ns, publish_ns)
+
+    def write_raw(self, topic: str, schema_name: str, data: bytes, log_ns: int) -> None:
+        """Record an already encoded message (copied from another recording)."""
+        cid = self.channels.get(topic)
+        if cid is None:
+            if schema_name == POSE_SCHEMA_NAME:
+                schema = POSE_SCHEMA
+            else:
+                kind = STRUCTS.get(schema_name.removeprefix(SCHEMA_PREFIX))
+                if kind is None:
+                    raise FlightLogError(f"unknown schema {schema_name!r}")
+                schema = json_schema(kind)
+            cid = self._channel(topic, schema_name, schema)
+        self._add(topic, cid, data, log_ns, None)
 
     def write_pose(self, topic: str, t_ns: int, x, y, z, qw, qx, qy, qz) -> None:
         """Record a foxglove.PoseInFrame on ``topic``."""

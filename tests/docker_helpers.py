@@ -71,6 +71,12 @@ vehicle enters the emergency hover for a few ms and is back under offboard contr
 tests allow those stumbles, and no more: no vehicle may land."""
 
 
+NICE = ["nice", "-n", "19"]
+"""The Compose client, run by the tests at the lowest priority: Compose v1 is a Python program
+that spends seconds of CPU on each call (an `exec` takes about 4 s), and where the containers get
+no real time it would take that CPU from the fleet (docs/live.md#docker). A user's `docker compose
+exec` costs the same; Compose v2 (a Go plugin) much less."""
+
 _built: list[float] = []
 
 
@@ -109,7 +115,7 @@ class Project:
 
     # ------------------------------------------------------------------ compose
     def compose(self, *args: str, check: bool = True, timeout: float = 300) -> str:
-        argv = [*compose_tool(), "-p", self.name]
+        argv = [*NICE, *compose_tool(), "-p", self.name]
         for f in self.files:
             argv += ["-f", f]
         r = subprocess.run([*argv, *args], cwd=ROOT, env=self.env, capture_output=True,
@@ -153,7 +159,7 @@ class Project:
         return out
 
     def exec(self, service: str, *argv: str) -> subprocess.CompletedProcess:
-        args = [*compose_tool(), "-p", self.name]
+        args = [*NICE, *compose_tool(), "-p", self.name]
         for f in self.files:
             args += ["-f", f]
         return subprocess.run([*args, "exec", "-T", service, *argv], cwd=ROOT, env=self.env,

@@ -97,6 +97,13 @@ class ArenaUp:
                 self.proc.kill()
 
 
+def run_tool(argv: list[str], env: dict) -> subprocess.CompletedProcess:
+    """An `arena` tool run to its end (30 s at most), its output captured; it must succeed."""
+    out = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    return out
+
+
 class LiveArena:
     """Start `arena ...` processes in their own process groups; :meth:`close` kills them all."""
 

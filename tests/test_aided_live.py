@@ -10,22 +10,14 @@ import os
 import subprocess
 
 import pytest
-from live_helpers import ROOT, ArenaUp, wait_for
+from live_helpers import ROOT, ArenaUp, run_tool, wait_for
 
 from arena.launcher import ARENA
 from channels import credentials
 
 
 def _status(up: ArenaUp) -> dict:
-    out = subprocess.run(
-        up.tool("status", "--json"),
-        cwd=ROOT,
-        env=up.env,
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    assert out.returncode == 0, out.stderr
+    out = run_tool(up.tool("status", "--json"), up.env)
     return {d["id"]: d for d in json.loads(out.stdout)}
 
 

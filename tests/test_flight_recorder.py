@@ -135,6 +135,57 @@ def test_a_recorded_campaign_names_each_trial_in_trials_mcap(tmp_path):
         assert abs(x_on) < 0.02  # the fault's line is x = 0
 
 
+@pytest.mark.live
+def test_a_live_campaign_records_its_arena_and_marks_each_trial(tmp_path):
+    """`--backend zenoh --record`: trials.mcap is the campaign's arena as `arena record` records
+    it; each row names its vehicle and its flight's span, and `--trial N` selects that flight."""
+    from arena.replay import Replay
+
+    f = tmp_path / "c.toml"
+    f.write_text(TINY)
+    out = tmp_path / "o"
+    argv = [*ARENA, "campaign", "run", str(f), "--out", str(out), "--quiet", "--record",
+            "--backend", "zenoh"]  # fmt: skip
+    p = subprocess.run(argv, cwd=ROOT, timeout=600, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    with open(out / "trials.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    spans = {}
+    for i, r in enumerate(rows):
+        where, _, span = r["recording"].partition("@")
+        assert where.startswith("arena/campaign-") and "/vehicle/c" in where, r["recording"]
+        a, b = (float(x) for x in span.split(".."))
+        assert 0.0 <= a < b
+        spans[i] = (where, a, b)
+    assert len({w for w, _, _ in spans.values()}) == len(rows)  # one vehicle per trial
+    by_topic: dict[str, list] = {}
+    for topic, _schema, ns, m, _ in _read_all(out / "trials.mcap"):
+        by_topic.setdefault(topic, []).append((ns, m))
+    start = min(ns for msgs in by_topic.values() for ns, _ in msgs)
+    for i, (where, a, b) in spans.items():
+        # the vehicle's telemetry lies in its flight, and shows its fail-safe after the fault
+        tel = [(ns, m) for ns, m in by_topic[f"{where}/telemetry"] if a <= (ns - start) / 1e9 <= b]
+        assert len(tel) > 30 * (b - a) * 0.8, (where, len(tel), b - a)
+        phases = {m.phase for _, m in tel}
+        assert {"offboard", "emergency_hover"} <= phases, phases
+        assert by_topic[f"{where}/cmd"] and by_topic[f"{where}/update"]
+        arena_root = where.rsplit("/vehicle/", 1)[0]
+        marks = [m for _, m in by_topic[f"{arena_root}/trial"] if m.index == i]
+        assert len(marks) == 1 and marks[0].vehicle == where.rsplit("/", 1)[1]
+        # a replay of row i is that flight
+        rp = Replay(None, str(out / "trials.mcap"), None, i)
+        try:
+            t0, duration = rp.span()
+            assert duration == pytest.approx(b - a, abs=1e-3)
+            assert (t0 - start) / 1e9 == pytest.approx(a, abs=1e-3)
+            n = sum(
+                1 for _, topic, _ in rp.messages(0.0, duration) if topic == f"{where}/telemetry"
+            )
+            assert n == len(tel)
+        finally:
+            rp.close()
+
+
 # ------------------------------------------------------------------------------ live arena
 
 

@@ -6,6 +6,7 @@ No wall-clock performance thresholds: the timeouts below only bound how long we 
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import subprocess
@@ -16,7 +17,7 @@ import pytest
 
 from arena.launcher import ARENA
 from channels import fault_board
-from tests.live_helpers import ROOT, LiveArena, impact_speed, wait_for
+from tests.live_helpers import ROOT, LiveArena, impact_speed, run_tool, wait_for
 
 TAKEOFF = 60.0  # s allowed for start-up (compile/cache load), 2 s calibration and the climb
 
@@ -60,17 +61,16 @@ def test_fleet_takes_off_and_flies_circles(arena):
         assert arena.tel[vid].phase == "offboard"
         assert math.isfinite(arena.tel[vid].cmd_latency_ms)
     # `arena status` lists the fleet from liveliness
-    out = subprocess.run(
-        [*ARENA, "status", "--connect", arena.endpoint],
-        cwd=ROOT,
-        env=arena.env,
-        capture_output=True,
-        text=True,
-        timeout=30,
-    )
-    assert out.returncode == 0, out.stderr
+    out = run_tool([*ARENA, "status", "--connect", arena.endpoint], arena.env)
     for vid in ids:
         assert vid in out.stdout and "offboard" in out.stdout
+    # and, with --json, whether each is on schedule: late steps since start, command latency
+    out = run_tool([*ARENA, "status", "--json", "--connect", arena.endpoint], arena.env)
+    rows = {r["id"]: r for r in json.loads(out.stdout)}
+    for vid in ids:
+        r = rows[vid]
+        assert 0.0 <= r["late_fraction"] < 0.01, r
+        assert 0.0 < r["cmd_latency_ms"] < 20.0, r
     for name in arena.procs:
         assert arena.alive(name), arena.log(name)
 

@@ -278,6 +278,32 @@ def test_clock_map_takes_the_quickest_delivery_and_follows_a_new_clock() -> None
     assert cm.update(rx + 0.005, 0.001) == pytest.approx(rx + 0.004)
 
 
+def test_a_stepping_clock_map_does_not_read_as_a_racing_vehicle() -> None:
+    """The clock map steps back by 4.9 ms when a quicker truth delivery comes in: two frames 5 ms
+    of motion apart are stamped 0.1 ms apart. The ground station's estimator keeps the velocity
+    (1 m/s, not the 7 m/s that b r / dt would make of it, beyond the lost-control margin)."""
+    import numpy as np
+
+    from arena import estimator, offboard
+
+    ob, op = offboard.OFFBOARD_STATE.new(1)[0], offboard.OFFBOARD_PARAMS.new(1)[0]
+    frame = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    for k in range(200):  # 1 s at 200 Hz, 1 m/s along x
+        frame[0] = 0.005 * k
+        estimator.on_frame(ob, op, frame, 0.005 * k)
+    assert ob["vel"][0] == pytest.approx(1.0, abs=1e-6)
+    t = 0.005 * 199
+    frame[0] += 0.005
+    estimator.on_frame(ob, op, frame, t + 0.0001)  # stamped 0.1 ms after the last
+    assert ob["vel"][0] == pytest.approx(1.0, abs=0.01)
+    assert ob["pos"][0] == pytest.approx(frame[0], abs=0.003)
+    for k in range(1, 40):  # the stamps go on 5 ms apart from the new mapping
+        frame[0] += 0.005
+        estimator.on_frame(ob, op, frame, t + 0.0001 + 0.005 * k)
+        assert abs(ob["vel"][0] - 1.0) < 0.3
+    assert ob["vel"][0] == pytest.approx(1.0, abs=0.05)
+
+
 def test_batch_capture_times_are_validated_and_optional() -> None:
     rows = [(0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0)] * 2
     good = msg.MocapBatch(t=1.0, ids=IDS, seqs=[1, 2], rows=rows, ts=[0.99, 0.995])

@@ -289,6 +289,40 @@ def test_ground_stage_machine_racing_vehicle_is_lost_control_and_margin_holds():
     assert c.stage() == "mission"
 
 
+def test_ground_stage_machine_a_fall_the_fail_safe_made_is_not_lost_control():
+    """Its entry gate cut the motors in the air (gate_angle): the vehicle falls faster than any
+    task asks plus the margin, but its fail-safe, not the regular controller, flies it; the ground
+    station does not judge it lost (it would stay down for good) and takes it off again from the
+    floor."""
+    s = Station()
+    s.flying()
+    asked = stages.asked_speed(s.g.gp[0], s.g.mission[0])
+    s.goal, s.speed = np.array([-3.0, -3.0, 0.0]), asked + 6.0
+    s.run(0.1, "motors_off", "gate_angle")  # in the air, at 6.6 m/s
+    assert s.stage() == "mission" and s.g.gs["losses"][s.tr.index] == 0
+    cmds = s.run(0.5, "motors_off", "gate_angle")  # on the floor, at rest
+    assert s.stage() == "takeoff" and cmds and all(c[4] == 1.0 for _, c in cmds[-5:])
+    # the same speed under offboard control is lost control
+    s2 = Station()
+    s2.flying()
+    s2.goal, s2.speed = np.array([-3.0, -3.0, 0.0]), asked + 6.0
+    s2.run(0.3, "offboard")
+    assert s2.stage() == "lost"
+
+
+def test_a_vehicle_whose_token_return_was_not_heard_is_met_again_by_its_telemetry():
+    """A router restart can lose a token's return: the ground station stops commanding a
+    vehicle whose token went, but telemetry still coming a second later means it is there, and
+    it is taken over where it is (in the air, or off the floor if it landed)."""
+    s = Station()
+    s.flying()
+    s.g.remove("v01", s.t)
+    assert s.run(0.9, "emergency_hover") == []  # telemetry in flight at the loss: not yet
+    assert not s.tr.present
+    cmds = s.run(0.5, "emergency_hover")
+    assert s.g.tracks["v01"].present and s.stage() == "mission" and cmds
+
+
 def test_ground_stage_machine_does_not_take_over_out_of_the_volume():
     """A vehicle met flying (a restarted ground station) is taken over where it is, unless it is
     outside the arena volume or racing."""

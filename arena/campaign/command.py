@@ -16,7 +16,9 @@ same files with the same columns; it fails with exit status 1 and one line if th
 from __future__ import annotations
 
 import re
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -69,8 +71,9 @@ def register(sub) -> None:
     r.add_argument(
         "--record",
         action="store_true",
-        help="also write DIR/trials.mcap: every trial's truth, onboard estimate, pose (200 Hz) "
-        "and phase changes, openable in Foxglove (the simulator backend)",
+        help="also write DIR/trials.mcap, openable in Foxglove: every trial's truth, onboard "
+        "estimate, pose (200 Hz) and phase changes (simulator); the campaign's arena as "
+        "`arena record` records it, each trial's vehicle and flight marked (--backend zenoh)",
     )
     r.add_argument("--quiet", action="store_true", help="no progress bar, no table")
     add_access_options(r)
@@ -139,11 +142,6 @@ def run_command(args) -> int:
     t_start = time.perf_counter()
     connect = _connect(args)
     c = spec.load(args.file)
-    if args.backend == "zenoh" and getattr(args, "record", False):
-        raise UsageError(
-            "--record is the simulator backend's; record a live campaign's arena with "
-            "`arena record --arena <its arena>`"
-        )
     if args.backend == "zenoh":
         return _run_live(args, c, connect, t_start)
     if args.seed is not None:
@@ -189,13 +187,17 @@ def _write_outputs(out, result, rows: list[dict], summary: dict) -> tuple[str, f
     from arena.campaign import compare, fig5, metrics
 
     table = compare.markdown(summary)
-    recorded = getattr(result, "flight", None) is not None
+    live_log = getattr(result, "flight_log", None)
+    recorded = getattr(result, "flight", None) is not None or live_log is not None
     names = (*OUTPUTS[:-1], *fig5.names(result), *(("trials.mcap",) if recorded else ()))
     with atomic_set(out, names) as new:
         if recorded:
             from arena.campaign import recording
 
-            where = recording.write(new / "trials.mcap", result)
+            if live_log is not None:
+                where = recording.write_live(new / "trials.mcap", result)
+            else:
+                where = recording.write(new / "trials.mcap", result)
             for row, t in zip(rows, result.trials, strict=True):
                 row["recording"] = where[t.index]
         metrics.write_trials_csv(new / "trials.csv", rows)
@@ -209,7 +211,7 @@ def _write_outputs(out, result, rows: list[dict], summary: dict) -> tuple[str, f
 
 
 def _run_live(args, c, connect, t_start: float) -> int:
-    from arena.campaign import live, metrics
+    from arena.campaign import live
 
     if args.seed is not None:
         if not 0 <= args.seed <= 2**63 - 1:
@@ -225,16 +227,35 @@ def _run_live(args, c, connect, t_start: float) -> int:
     if not args.quiet and sys.stderr.isatty():
         n = sum(c.trials_of(k) for k in c.case) * (2 if ideal_too else 1)
         bar = ProgressBar(f"{c.name} (live): {n} trials", c.duration)
+    tmp = (
+        Path(tempfile.mkdtemp(prefix="arena-campaign-")) if getattr(args, "record", False) else None
+    )
     try:
         result = live.run(
-            c, ideal_too, connect, bar, state_dir=args.state_dir, insecure=args.insecure
+            c,
+            ideal_too,
+            connect,
+            bar,
+            state_dir=args.state_dir,
+            insecure=args.insecure,
+            record=None if tmp is None else tmp / "arena.mcap",
         )
+        if bar is not None:
+            bar.close()
+            bar = None
+        return _live_outputs(args, c, result, out, t_start)
     except live.LiveError as exc:
         print(f"arena campaign: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1
     finally:
         if bar is not None:
             bar.close()
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _live_outputs(args, c, result, out, t_start: float) -> int:
+    from arena.campaign import metrics
 
     t_metrics = time.perf_counter()
     rows = result.rows

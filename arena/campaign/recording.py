@@ -8,6 +8,12 @@ so its channels are ``arena/C-00012/vehicle/v01/truth`` (true pose and velocity)
 its run). ``arena/C-00012/trial`` holds its row's identity and its fault onset is a
 ``arena/C-00012/fault/<kind>/v01`` event; trials.csv names the prefix in its ``recording``
 column.
+
+A live campaign (``--backend zenoh --record``) is recorded as `arena record` records any arena:
+every channel of its private arena ``campaign-<hex>``, on the wall clock. Its trials share that
+arena, so each gets an ``arena/campaign-<hex>/trial`` message naming the vehicle that flew it
+and the span of its flight, and trials.csv's ``recording`` reads
+``arena/campaign-<hex>/vehicle/c00v02@12.300..41.850`` (s from the start of the recording).
 """
 
 from __future__ import annotations
@@ -114,3 +120,27 @@ def _trial(log: fl.FlightLog, r: Result, t) -> str:
 def _clip(v) -> list[float]:
     lim = msg.MAX_SPEED
     return [min(max(float(x), -lim), lim) for x in v]
+
+
+def write_live(path, r) -> dict[int, str]:
+    """DIR/trials.mcap of a live run (live.run(record=...)): `arena record`'s file of the
+    campaign's arena, every message copied, and a Trial message at the start of each trial's
+    flight; where each trial is."""
+    src = r.flight_log
+    first = min((ns for _, _, ns, _ in fl.read(src)), default=0)
+    first = min([first, *(a for _, a, _ in r.spans.values())])  # the file's log-time start
+    root = keys.arena_root(r.info["arena"])
+    log = fl.FlightLog(path, flush_every=math.inf)
+    out: dict[int, str] = {}
+    try:
+        for topic, schema, ns, data in fl.read(src):
+            log.write_raw(topic, schema, data, ns)
+        for t in r.trials:
+            vid, a, b = r.spans[t.index]
+            marker = fl.Trial(t.index, t.case, t.trial, t.seed, t.variant, t.profile, root,
+                              vehicle=vid, start_ns=a, end_ns=b)  # fmt: skip
+            log.write(f"{root}/trial", marker, a)
+            out[t.index] = f"{root}/vehicle/{vid}@{(a - first) / 1e9:.3f}..{(b - first) / 1e9:.3f}"
+    finally:
+        log.close()
+    return out

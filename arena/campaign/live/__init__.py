@@ -81,6 +81,8 @@ class LiveResult:
     batch: Any
     sim_seconds: float  # wall time flying
     info: dict
+    flight_log: Path | None = None  # `arena record`'s file of the campaign's arena (--record)
+    spans: dict[int, tuple[str, int, int]] | None = None  # trial -> (vid, wall ns of its flight)
 
 
 def _free_port() -> int:
@@ -99,13 +101,16 @@ def run(
     on_processes: Callable[[list[int]], None] | None = None,
     state_dir: str | None = None,
     insecure: bool = False,
+    record: Path | None = None,
 ) -> LiveResult:
     """Fly every trial of ``c`` on live vehicles; ``connect`` None: spawn a private router.
 
     A trial the host disturbed (analysis.disturbed) is flown again, up to ``RETRIES`` times;
     summary.json's ``live`` block lists the retries and any trial still disturbed. Every process
     of the campaign is the user ``campaign`` of the state directory (channels.credentials), unless
-    ``insecure``."""
+    ``insecure``. ``record``: `arena record` records the campaign's arena into that file
+    meanwhile, and each trial's flight (its vehicle, the wall time of its flight) is kept in
+    ``spans``."""
     from channels import credentials
     from channels import session as zs
 
@@ -132,6 +137,7 @@ def run(
     flown: dict[str, dict] = {}
     todo: list[Trial] = []
     first = 0
+    spans: dict[int, tuple[str, int, int]] = {}
     rows: list[dict | None] = [None] * len(trials)
     recs: list[np.ndarray | None] = [None] * len(trials)
     onset_t = np.full(len(trials), math.nan)
@@ -173,6 +179,9 @@ def run(
         noise += ["--model", f"mocap_att_noise_deg={att_noise!r}"]
         mocap = arena_argv("mocap", *noise, "--connect", ep, "--arena", arena, *secure)
         procs.start(Child("mocap", mocap, env=env))
+        recorder = None
+        if record is not None:
+            recorder = _start_recorder(procs, record, ep, arena, secure, env)
         ground = TrialGround(c, session, arena, stopped=lambda: bool(stopped))
         todo = list(trials)
         for attempt in range(RETRIES + 1):
@@ -193,8 +202,11 @@ def run(
                     if progress is not None and a == 0:  # first attempt: flights 0..n_first-1
                         progress(min(0.999, (k + frac) / max(n_first, 1)))
 
+                t_fly = time.time_ns()
                 ground.fly(fl, procs, child, prog)
                 procs.stop(child)
+                for lane in fl.lanes:
+                    spans[lane.trial.index] = (lane.vid, t_fly, time.time_ns())
                 m = re.search(r"(\d+) late \(([\d.]+) %\), (\d+) resyncs", procs.log(child.name))
                 if m:
                     resyncs[child.name] = {
@@ -226,6 +238,8 @@ def run(
             todo = again
         if stopped:
             raise KeyboardInterrupt
+        if recorder is not None:
+            _stop_recorder(procs, recorder)
         if progress is not None:
             progress(1.0)
         ok = True
@@ -276,4 +290,28 @@ def run(
         SimpleNamespace(sim={"t_onset": onset_t, "onset_pos": onset_pos}),
         time.perf_counter() - t0,
         info,
+        flight_log=record,
+        spans=spans if record is not None else None,
     )
+
+
+RECORDER_READY = 15.0  # s for `arena record` to subscribe before the first flight
+
+
+def _start_recorder(procs: Children, path: Path, ep: str, arena: str, secure, env) -> Child:
+    """`arena record` on the campaign's arena, subscribed before anything flies."""
+    argv = arena_argv("record", "--out", str(path), "--connect", ep, "--arena", arena, *secure)
+    child = procs.start(Child("recorder", argv, env=env))
+    deadline = time.monotonic() + RECORDER_READY
+    while "recording arena" not in procs.log("recorder"):
+        if child.exited() is not None or time.monotonic() > deadline:
+            raise LiveError("the recorder did not start\n" + procs.log("recorder"))
+        time.sleep(0.05)
+    return child
+
+
+def _stop_recorder(procs: Children, child: Child) -> None:
+    """SIGTERM: the recorder finishes its file (summary, index) and says what it wrote."""
+    rc = procs.stop(child)
+    if rc != 0 or "arena record:" not in procs.log("recorder").split("recording arena")[-1]:
+        raise LiveError("the recorder did not finish its file\n" + procs.log("recorder"))
