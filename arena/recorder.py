@@ -93,6 +93,7 @@ class Recorder:
         self.stats = Stats()
         self.clocks: dict[tuple, Clock] = collections.defaultdict(Clock)
         self.t_pose: dict[str, int] = {}
+        self._routes: dict[str, tuple[str | None, str]] = {}  # key -> what it carries
         self.t_start = time.monotonic()
         self.closing = False
         ids = sorted(self.only) if self.only else [keys.WILD]
@@ -128,26 +129,26 @@ class Recorder:
         return n
 
     def _write(self, key: str, payload: bytes, arrival: int) -> None:
-        parts = key.split("/")
+        route = self._routes.get(key)
+        if route is None:
+            route = self._routes[key] = _route(key)
+        kind, name = route
         try:
-            if len(parts) >= 4 and parts[2] == "vehicle":
-                vid, leaf = parts[3], parts[4]
-                m = _DECODERS[leaf].decode(payload)
-                if isinstance(m, msg.Command | msg.StateUpdate):
-                    m = msgspec.structs.replace(m, lease=0)  # the owner's secret stays out
+            if kind == "telemetry":
+                m = _DECODERS[kind].decode(payload)
                 self.stats.seq(key, m.seq)
-                if leaf == "telemetry":
-                    log_ns = self.clocks["vehicle", vid].log_ns(int(m.t * 1e9), arrival)
-                elif leaf == "cmd" and m.sent_ns > 0:
-                    log_ns = m.sent_ns
-                else:
-                    log_ns = arrival
-            elif len(parts) >= 5 and parts[2] == "batch" and parts[4] == "truth":
+                log_ns = self.clocks["vehicle", name].log_ns(int(m.t * 1e9), arrival)
+            elif kind == "cmd" or kind == "update":
+                # the owner's secret stays out
+                m = msgspec.structs.replace(_DECODERS[kind].decode(payload), lease=0)
+                self.stats.seq(key, m.seq)
+                log_ns = m.sent_ns if kind == "cmd" and m.sent_ns > 0 else arrival
+            elif kind == "truth":
                 m = _TRUTH.decode(payload)
                 self.stats.seq(key, m.seq)
-                log_ns = self.clocks["vehicles", parts[3]].log_ns(int(m.t * 1e9), arrival)
+                log_ns = self.clocks["vehicles", name].log_ns(int(m.t * 1e9), arrival)
                 self._poses(m, log_ns)
-            elif len(parts) >= 5 and parts[2] == "batch":
+            elif kind == "mocap":
                 m = _MOCAP.decode(payload)
                 log_ns = self.clocks["mocap", ""].log_ns(int(m.t * 1e9), arrival)
                 if self.only is not None:
@@ -159,7 +160,7 @@ class Recorder:
                         rows=[m.rows[i] for i in keep],
                         ts=[m.ts[i] for i in keep] if m.ts else [],
                     )
-            elif len(parts) >= 3 and parts[2] == "fault":
+            elif kind == "fault":
                 m = faults.decode_event(payload)
                 log_ns = int(m.t * 1e9) if m.t > 0 else arrival
             else:
@@ -210,6 +211,22 @@ class Recorder:
         rejected = sum(self.stats.rejected.values())
         lines.append(f"  dropped: {sum(self.stats.gaps.values())} lost, {rejected} rejected")
         return "\n".join(lines)
+
+
+def _route(key: str) -> tuple[str | None, str]:
+    """What a key carries: (telemetry | cmd | update, vehicle id), (truth, source), (mocap, ""),
+    (fault, ""), or (None, "") for anything else."""
+    parts = key.split("/")
+    if len(parts) == 5 and parts[2] == "vehicle" and parts[4] in KINDS:
+        return parts[4], parts[3]
+    if len(parts) == 5 and parts[2] == "batch":
+        if parts[4] == "truth":
+            return "truth", parts[3]
+        if parts[4] == "mocap":
+            return "mocap", ""
+    if len(parts) >= 3 and parts[2] == "fault":
+        return "fault", ""
+    return None, ""
 
 
 def _kind(topic: str) -> str:

@@ -25,6 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.profile_fleet import _threads  # noqa: E402
 from channels import flight_log as fl  # noqa: E402
 from tests.live_helpers import ArenaUp  # noqa: E402
 
@@ -45,17 +46,22 @@ def main(argv=None) -> int:
         load0 = os.getloadavg()
         before = os.times()
         t0 = time.monotonic()
-        rec = subprocess.run(
+        rec = subprocess.Popen(
             up.tool("record", "--out", str(out), "--duration", str(60.0 * a.minutes)),
-            cwd=ROOT, env=up.env, capture_output=True, text=True,
+            cwd=ROOT, env=up.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
+        threads: dict[str, float] = {}
+        while rec.poll() is None:  # its threads' CPU, read until it is about to exit
+            threads = _threads(rec.pid) or threads
+            time.sleep(1.0)
+        stdout, stderr = rec.communicate()
         wall = time.monotonic() - t0
         after = os.times()
         load1 = os.getloadavg()
     finally:
         up.stop()
     if rec.returncode != 0:
-        print(rec.stderr, file=sys.stderr)
+        print(stderr, file=sys.stderr)
         return 1
     cpu = (after.children_user - before.children_user) + (
         after.children_system - before.children_system
@@ -83,6 +89,8 @@ def main(argv=None) -> int:
     size = out.stat().st_size
     frac = [(v[3] - v[1]) / max(v[2] - v[0], 1) for v in late.values()]
     print(f"recorder: {wall:.0f} s wall, CPU {cpu:.1f} s = {100 * cpu / wall:.1f} % of one core")
+    top = sorted(threads.items(), key=lambda kv: -kv[1])[:5]
+    print("  by thread (% of one core): " + ", ".join(f"{k} {100 * v / wall:.1f}" for k, v in top))
     for kind in sorted(counts):
         g = f", {gaps[kind]} lost (sequence gaps)" if kind in SEQ_KINDS else ""
         print(f"  {kind:<10} {counts[kind]:>10} messages{g}")

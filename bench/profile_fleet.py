@@ -6,17 +6,18 @@ in offboard flight, then over ``--seconds``:
 
 * each process's CPU (utime + stime from /proc, % of one core) split by thread name (Zenoh's
   runtime threads, the Python main thread, the interpreter's others), from /proc/<pid>/task;
-* ``py-spy record --nonblocking`` on each process's Python threads: the share of samples per
-  leaf function and per category (Zenoh's Python API, msgspec, numba kernels, the fleet's own
-  Python, waiting), so the Python side of a process can be read next to its Rust threads.
+* with ``--spy``, ``py-spy record --nonblocking`` on each process's Python threads: the share
+  of samples per leaf function and per category (Zenoh's Python API, msgspec, numba kernels,
+  the fleet's own Python, waiting), so the Python side can be read next to the Rust threads.
 
-py-spy samples without stopping the processes (``--nonblocking``), at ``--rate`` Hz; it costs
-some CPU of its own, so the late-step and latency figures of a profiled run are not the fleet's
-(bench/bench_fleet.py measures those). Needs py-spy (pip install py-spy) and root or
-ptrace permission.
+py-spy samples without stopping the processes (``--nonblocking``), at ``--rate`` Hz, at the
+default priority (the fleet's SCHED_FIFO threads preempt it, so it takes fewer samples than asked,
+more of them where the fleet sleeps); it costs some CPU of its own, so the late-step and latency
+figures of a profiled run are not the fleet's (bench/bench_fleet.py measures those). Needs py-spy
+(pip install py-spy) and root or ptrace permission.
 
-    .venv/bin/python bench/profile_fleet.py --vehicles 64
-    .venv/bin/python bench/profile_fleet.py --vehicles 128 --seconds 20 --top 12
+    .venv/bin/python bench/profile_fleet.py --vehicles 64 --spy
+    .venv/bin/python bench/profile_fleet.py --vehicles 128 --seconds 20
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import argparse
 import collections
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -37,6 +39,7 @@ from arena.launcher import auto_per_process  # noqa: E402
 from tests.live_helpers import LiveArena  # noqa: E402
 
 HZ = os.sysconf("SC_CLK_TCK")
+
 
 CATEGORIES = (  # (category, substrings of a frame "function (file)"), first match wins
     ("waiting", ("sleep", "wait (", "select", "try_recv", "recv (", "_wait_for_tstate_lock")),
@@ -120,17 +123,25 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=int, default=200, help="py-spy samples per second")
     ap.add_argument("--top", type=int, default=8, help="leaf functions shown per process")
     ap.add_argument("--mission", default="circle", choices=("hover", "circle", "line"))
+    ap.add_argument("--spy", action="store_true", help="also sample the Python threads (py-spy)")
     a = ap.parse_args(argv)
     spy = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
-    if not Path(spy).exists():
+    if a.spy and not Path(spy).exists():
         print("profile_fleet: py-spy is not installed (pip install py-spy)", file=sys.stderr)
         return 2
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # the fleet goes too (finally)
     k = a.per_process or auto_per_process(a.vehicles)
     tmp = Path(tempfile.mkdtemp(prefix="profile-fleet-"))
     arena = LiveArena(tmp)
     try:
         ids = arena.start_fleet(a.vehicles, a.mission, per_process=k, truth=False)
-        arena.wait(lambda: arena.all_flying(ids, 0.5), 120.0, "fleet flying")
+        try:
+            arena.wait(lambda: arena.all_flying(ids, 0.5), 90.0, "fleet flying")
+            flying = "every vehicle in offboard flight"
+        except AssertionError:  # beyond the machine: profile it as it is
+            arena.pump()
+            n = sum(1 for v in ids if (t := arena.tel.get(v)) is not None and t.phase == "offboard")
+            flying = f"NOT flying: {n} of {len(ids)} in offboard after 90 s"
         time.sleep(3.0)  # past the take-off transients
         procs = {name: p.pid for name, p in arena.procs.items()}
         spies = {
@@ -154,22 +165,35 @@ def main(argv=None) -> int:
                 stderr=subprocess.DEVNULL,
             )  # fmt: skip
             for name, pid in procs.items()
+            if a.spy
         }
         before = {name: _threads(pid) for name, pid in procs.items()}
         t0 = time.monotonic()
         load0 = os.getloadavg()[0]
+        if not spies:
+            time.sleep(a.seconds)
         for s in spies.values():
-            s.wait(timeout=a.seconds + 60)
+            try:
+                s.wait(timeout=a.seconds + 30)
+            except subprocess.TimeoutExpired:
+                s.kill()
         dt = time.monotonic() - t0
         after = {name: _threads(pid) for name, pid in procs.items()}
         arena.pump()
         late = [t.late_steps / max(t.steps, 1) for v in ids if (t := arena.tel.get(v)) is not None]
+        _report(a, k, dt, load0, flying, late, procs, before, after, tmp)
     finally:
         arena.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+def _report(a, k, dt, load0, flying, late, procs, before, after, tmp) -> None:
     print(
         f"{a.vehicles} vehicles ({-(-a.vehicles // k)} processes x {k}), mission {a.mission}, "
-        f"{dt:.0f} s profiled, {os.cpu_count()} cores, load {load0:.2f}; late steps since "
-        f"start (incl. take-off) max {100 * max(late, default=0):.2f} %; py-spy at {a.rate} Hz"
+        f"{dt:.0f} s profiled, {os.cpu_count()} cores, load {load0:.2f}; {flying}; late steps "
+        f"since start (incl. take-off) max {100 * max(late, default=0):.2f} %; "
+        + (f"py-spy at {a.rate} Hz (where the Python threads were when it ran)" if a.spy else "")
     )
     groups: dict[str, list[str]] = collections.defaultdict(list)
     for name in procs:
@@ -187,7 +211,7 @@ def main(argv=None) -> int:
         parts = ", ".join(f"{th} {100.0 * c / dt:.1f}" for th, c in top if c > 0)
         label = f"{group} ({len(names)})" if len(names) > 1 else group
         print(f"{label:<20} {cpu:>7.1f}  {parts}")
-    print(f"{'all':<20} {total:>7.1f}  (of {100 * (os.cpu_count() or 1)})")
+    print(f"{'all':<20} {total:>7.1f}  (of {100 * (os.cpu_count() or 1)})", flush=True)
     for group, names in groups.items():
         leaves: collections.Counter = collections.Counter()
         cats: collections.Counter = collections.Counter()
@@ -203,9 +227,7 @@ def main(argv=None) -> int:
             f"{c} {100.0 * m / n:.0f} %" for c, m in cats.most_common()
         ))  # fmt: skip
         for leaf, m in leaves.most_common(a.top):
-            print(f"  {100.0 * m / n:5.1f} %  {leaf[:110]}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    return 0
+            print(f"  {100.0 * m / n:5.1f} %  {leaf[:110]}", flush=True)
 
 
 if __name__ == "__main__":

@@ -153,9 +153,12 @@ def _name(x: float) -> str:
     return "NaN" if math.isnan(x) else ("Infinity" if x > 0 else "-Infinity")
 
 
+_JSON = msgspec.json.Encoder()
+
+
 def encode(m: msgspec.Struct) -> bytes:
     """One message as recorded: msgspec's JSON, non-finite floats as strings."""
-    data = msgspec.json.encode(m)
+    data = _JSON.encode(m)
     if b"null" not in data:  # the common case: every float finite (msgspec writes NaN as null)
         return data
     # the usual non-finite ones are top-level (an age of inf, a latency of NaN): patch those
@@ -217,7 +220,6 @@ class FlightLog:
         self.t_flush = time.monotonic()
         self.schemas: dict[str, int] = {}
         self.channels: dict[str, int] = {}
-        self.counts: dict[str, int] = {}
         self.bytes = 0
         self.closed = False
 
@@ -233,7 +235,6 @@ class FlightLog:
         if cid is None:
             sid = self._schema(schema_name, schema)
             cid = self.channels[topic] = self.writer.register_channel(topic, "json", sid)
-            self.counts[topic] = 0
         return cid
 
     def write(self, topic: str, m: msgspec.Struct, log_ns: int, publish_ns: int | None = None):
@@ -270,7 +271,6 @@ class FlightLog:
         log_ns = max(int(log_ns), 0)
         pub = log_ns if publish_ns is None else max(int(publish_ns), 0)
         self.writer.add_message(cid, log_time=log_ns, data=data, publish_time=pub)
-        self.counts[topic] += 1
         self.bytes += len(data)
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
