@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -171,6 +172,7 @@ def main(argv=None) -> int:
         "--ping", action="store_true", help="first, the bare Zenoh one-way latency the same way"
     )
     a = ap.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # a killed bench stops its fleet
     runs = (
         [tuple(int(x) for x in item.split(":")) for item in a.matrix.split(",") if item]
         if a.matrix

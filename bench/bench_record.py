@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import collections
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -37,6 +38,7 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", type=int, default=50)
     ap.add_argument("--minutes", type=float, default=10.0)
     a = ap.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))  # a killed bench stops its fleet
     tmp = Path(tempfile.mkdtemp(prefix="bench-record-"))
     up = ArenaUp(a.vehicles, "--mission", "hover", "--no-dashboard", state=tmp / "state")
     out = tmp / "fleet.mcap"
