@@ -199,12 +199,12 @@ def run(
                 except msg.RejectedMessage:
                     rejected += 1
                     continue
-                known = g.tracks.get(tel.id)
-                if known is None or known.present:  # a new one is discovered by its telemetry
-                    tr = g.heard(
-                        tel.id, tel.phase, tel.reason, t, tel.owner, tel.lease_epoch, tel.lease_tag
-                    )
-                    attach(tr)
+                # a new one is discovered by its telemetry; one whose token went is heard again
+                # only if its telemetry outlives the token (Ground.heard, TOKEN_GRACE)
+                tr = g.heard(
+                    tel.id, tel.phase, tel.reason, t, tel.owner, tel.lease_epoch, tel.lease_tag
+                )
+                attach(tr)
             n = 0
             tracks = g.tracks
             while n < FRAMES_PER_TICK - 256 and (s := poses.try_recv()) is not None:

@@ -220,23 +220,6 @@ class Project:
             ),
         ]
 
-    def settled(self, ids, seconds: float, z: float = 0.7) -> bool:
-        """Every vehicle in offboard flight, none of them in the fail-safe for ``seconds`` s
-        of its own clock (the start-up of twelve containers is over)."""
-        with self._lock:
-            return all(
-                v in self.tel
-                and self.tel[v].phase == "offboard"
-                and self.tel[v].z > z
-                and self.tel[v].t > seconds
-                and all(
-                    tr.t < self.tel[v].t - seconds
-                    for tr in self.tel[v].transitions
-                    if tr.dst != "offboard"
-                )
-                for v in ids
-            )
-
     def flying(self, ids, z: float = 0.7) -> bool:
         with self._lock:
             return all(

@@ -26,7 +26,6 @@ pytestmark = MARKS
 N = 12
 IDS = [f"v{i:02d}" for i in range(1, N + 1)]
 UP_LIMIT = 120.0  # s from `up` to all twelve in offboard flight (measured: docs/live.md#docker)
-SETTLE = 10.0  # s every vehicle flies without a stumble before the tools are run inside
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +39,6 @@ def demo(tmp_path_factory):
         p.wait(lambda: p.flying(IDS), UP_LIMIT, f"{IDS} in offboard flight")
         p.t_up = time.monotonic() - t0
         print(f"compose up -> all {N} in offboard flight: {p.t_up:.1f} s")
-        # the tools' checks below allow no landing: first let the start-up of the containers
-        # (the dashboard's among them) pass, each vehicle 10 s in offboard flight without a stumble
-        p.wait(lambda: p.settled(IDS, SETTLE), UP_LIMIT, f"{IDS} {SETTLE} s in flight, settled")
-        print(f"... and settled: {time.monotonic() - t0:.1f} s")
         yield p
     finally:
         p.down()
