@@ -330,7 +330,10 @@ def supervise(gs, gp, ob, op, mi, t: float) -> None:
         _lose(gs, ob, t)  # the regular controller does not hold it: the fail-safe takes over
         return
     if st == WAIT:
-        if heard and seen and ph == IDLE and not gs.calibrating and inside(gp, ob):
+        # idle, or its entry gate cut the motors on the floor while we were away (a router
+        # restart): the firmware hands control back from either
+        resting = ph == IDLE or (ph == MOTORS_OFF and z < 0.15)
+        if heard and seen and resting and not gs.calibrating and inside(gp, ob):
             take_off(gs, gp, ob, op, mi, t)
         elif ops and heard and seen and gs.has_home and z > 0.3 and _flying(ph):
             if lost_control(gp, ob, mi):

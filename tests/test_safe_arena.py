@@ -323,6 +323,14 @@ def test_a_vehicle_whose_token_return_was_not_heard_is_met_again_by_its_telemetr
     assert s.g.tracks["v01"].present and s.stage() == "mission" and cmds
 
 
+def test_a_vehicle_met_on_the_floor_with_its_motors_cut_is_taken_off():
+    """Met afresh (a router restart) after its entry gate cut the motors on the floor while the
+    station was away: it reports motors_off, not idle, and is taken off like an idle one."""
+    s = Station()
+    s.run(0.3, "motors_off", "gate_angle")
+    assert s.stage() == "takeoff"
+
+
 def test_ground_stage_machine_does_not_take_over_out_of_the_volume():
     """A vehicle met flying (a restarted ground station) is taken over where it is, unless it is
     outside the arena volume or racing."""
