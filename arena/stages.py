@@ -332,7 +332,7 @@ def supervise(gs, gp, ob, op, mi, t: float) -> None:
     if st == WAIT:
         # idle, or its entry gate cut the motors on the floor while we were away (a router
         # restart): the firmware hands control back from either
-        resting = ph == IDLE or (ph == MOTORS_OFF and z < 0.15)
+        resting = ph == IDLE or at_rest(z < 0.15, ph)
         if heard and seen and resting and not gs.calibrating and inside(gp, ob):
             take_off(gs, gp, ob, op, mi, t)
         elif ops and heard and seen and gs.has_home and z > 0.3 and _flying(ph):
