@@ -361,7 +361,9 @@ def fleet_status(session, arena: str, listen_s: float = 0.3) -> list[dict]:
     from channels import keys
     from channels import messages as msg
 
-    sub = session.declare_subscriber(keys.telemetry(arena, "*"), zenoh.handlers.RingChannel(4096))
+    sub = session.declare_subscriber(
+        keys.batch(arena, "*", "telemetry"), zenoh.handlers.RingChannel(4096)
+    )
     ids = set()
     for rep in session.liveliness().get(keys.alive(arena, "vehicle", "*"), timeout=1.0):
         if rep.ok is not None:
@@ -376,11 +378,12 @@ def fleet_status(session, arena: str, listen_s: float = 0.3) -> list[dict]:
     while True:
         while (s := sub.try_recv()) is not None:
             try:
-                t = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+                rows = msg.decode(s.payload.to_bytes(), msg.TelemetryBatch).rows
             except msg.RejectedMessage:
                 continue
-            if t.id not in latest or t.seq > latest[t.id].seq:
-                latest[t.id] = t
+            for t in rows:
+                if t.id not in latest or t.seq > latest[t.id].seq:
+                    latest[t.id] = t
         if ids <= latest.keys() or time.monotonic() >= t_end:
             break
         time.sleep(0.005)

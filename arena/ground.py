@@ -9,6 +9,13 @@ A vehicle whose liveliness token goes (a ``kill`` fault cut its power, its proce
 longer commanded. When its token comes back it starts from scratch: wait for its power-on
 calibration, take off vertically from where it lies, fly its mission about its pad.
 
+The vehicles of one vehicle process are heard in one telemetry batch and commanded in one
+command batch per pass (channels.keys.batch, ``<source>`` the process): the station keeps each
+vehicle's source, and puts the 60 Hz command slots and 10 Hz update slots of one source's vehicles
+together, so that a pass commands all of them or none. A vehicle is bound to the first source
+heard for it after its liveliness token appeared; rows about it from any other source are refused
+and counted (``foreign_rows``), so one vehicle host cannot speak for another's vehicles.
+
 A vehicle obeys only its owner (channels.messages.Lease): the station asks each vehicle for a
 lease under its own id and a secret token, and commands only the vehicles whose telemetry names
 it their owner with its lease's tag. It asks when the vehicle has no owner, its owner's
@@ -78,8 +85,9 @@ class Track:
     owner: str = ""  # its owner, as it reported it
     epoch: int = 0  # its lease's epoch, as it reported it
     t_asked: float = -math.inf  # when we last asked it for a lease
-    cmd_pub: object = None
-    upd_pub: object = None
+    source: str = ""  # the vehicle process whose batches speak for it ("" not yet bound)
+    cmd_link: object = None  # its command and data links' models (channels.link.new_link)
+    upd_link: object = None
     lease_pub: object = None
 
 
@@ -131,6 +139,8 @@ class Ground:
         self.grounds_alive: set[str] = set()  # ground stations whose token is alive
         self.tracks: dict[str, Track] = {}
         self.by_index: list[Track] = []
+        self.sources: dict[str, int] = {}  # vehicle process -> its slot number (command phase)
+        self.foreign_rows = 0  # batch rows refused: about a vehicle bound to another source
         self._alloc(capacity)
 
     def _alloc(self, cap: int) -> None:
@@ -165,6 +175,7 @@ class Ground:
                 self._reset(tr, t)
                 tr.present = True
                 tr.reason = ""
+                tr.source = ""  # a restarted process may host it under another source
                 self.present[tr.index] = True
             return tr
         i = len(self.by_index)
@@ -190,6 +201,7 @@ class Ground:
         seqs = int(self.ob["cmd_seq"][i]), int(self.ob["upd_seq"][i])
         self.ob[i] = offboard.OFFBOARD_STATE.new(1)[0]
         self.ob["cmd_seq"][i], self.ob["upd_seq"][i] = seqs
+        self._update_slot(i, t)
         self.mission[i] = offboard.MISSION.new(1)[0]
         gs = self.gs[i]
         gs["stage"], gs["t_stage"] = stages.WAIT, t
@@ -213,15 +225,23 @@ class Ground:
         owner: str = "",
         epoch: int = 0,
         tag: int | None = None,
-    ) -> Track:
+        source: str = "",
+    ) -> Track | None:
         """The vehicle's telemetry arrived at t: what it says of itself (discovered if new).
 
         A vehicle whose token went but whose telemetry still comes TOKEN_GRACE s later is there
         (its token's return was not heard: a router restart can lose it) and is met afresh, as
-        if its token had come back; telemetry that was merely in flight at its loss is not."""
+        if its token had come back; telemetry that was merely in flight at its loss is not.
+        ``source``: the vehicle process whose batch carried it (see :meth:`bind`); None is
+        returned, and nothing applied, for a row from a source the vehicle is not bound to."""
         tr = self.tracks.get(vid)
+        if source and tr is not None and tr.source and tr.source != source:
+            self.foreign_rows += 1
+            return None
         if tr is None or (not tr.present and t - tr.t_gone > TOKEN_GRACE):
             tr = self.add(vid, t)
+        if source and not tr.source:
+            self.bind(tr, source, t)
         if tr.present:
             gs = self.gs[tr.index]
             gs["t_heard"] = t
@@ -230,6 +250,27 @@ class Ground:
             tr.reason = reason
             self._owner(tr, owner, epoch, self.tag if tag is None else tag, t)
         return tr
+
+    def bind(self, tr: Track, source: str, t: float) -> None:
+        """Bind the vehicle to the vehicle process ``source`` and give it that source's command
+        and update slots: one command batch and one update batch per source and slot."""
+        tr.source = source
+        slot = self.sources.setdefault(source, len(self.sources))
+        i = tr.index
+        period = float(self.op["period"][i])
+        self.gp["cmd_phase"][i] = stages.cmd_phase(slot, period)
+        if stages.commanding(int(self.gs["stage"][i])):  # already flying: move it to the slot
+            self.ob["t_next_ctrl"][i] = t + (self.gp["cmd_phase"][i] - t) % period
+        self._update_slot(i, t)
+
+    def _update_slot(self, i: int, t: float) -> None:
+        """Its next state update on its source's slot of the update period."""
+        tr = self.by_index[i]
+        if not tr.source:
+            return
+        up = float(self.op["update_period"][i])
+        phase = stages.cmd_phase(self.sources[tr.source], up)
+        self.ob["t_next_update"][i] = t + (phase - t) % up
 
     def _owner(self, tr: Track, owner: str, epoch: int, tag: int, t: float) -> None:
         tr.owner, tr.epoch = owner, epoch

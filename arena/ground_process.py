@@ -2,13 +2,15 @@
 
 Each 2 ms tick reads as
 
-* **inputs**: liveliness (vehicles appear and go), telemetry (what each vehicle says of itself)
-  and the mocap service's batches (one per frame, every visible vehicle);
+* **inputs**: liveliness (vehicles appear and go), the vehicle processes' telemetry batches
+  (what each vehicle says of itself) and the mocap service's batches (one per frame, every
+  visible vehicle);
 * **step**: frames into the estimator, a state update due at 10 Hz per vehicle; the stage machine
   (arena.stages) at 125 Hz; the commands due at 60 Hz per vehicle;
-* **outputs**: state updates (reliable) and commands (real-time priority, dropped rather than
-  queued under congestion), each through its vehicle's link model (faults), both carrying the
-  station's lease; lease requests to the vehicles it does not own yet (arena.ground);
+* **outputs**: per vehicle process, one batch of the state updates (reliable) and one of the
+  commands (real-time priority, dropped rather than queued under congestion) due in this tick,
+  each row through its vehicle's link model (faults), both carrying the station's lease; lease
+  requests to the vehicles it does not own yet (arena.ground);
 * **faults**: the fault table's link state of every vehicle.
 
 The station's identity is ``--id`` (its token alive/offboard/<id>): one that is already alive
@@ -31,7 +33,8 @@ from arena.ground import Ground, MissionSpec, Track, warm_up
 from channels import fault_board, keys
 from channels import messages as msg
 from channels import session as zs
-from channels.link import LinkedPublisher, reset_link, set_link
+from channels.batch import BatchSender
+from channels.link import new_link, reset_link, set_link
 from channels.link import warm_up as warm_up_link
 from channels.runtime import Pacer, SignalStop, freeze_gc, realtime, rt_priority, undeclare_quietly
 
@@ -40,27 +43,63 @@ STAGES_EVERY = 4  # ticks: the stage machine at 125 Hz is plenty (its timeouts a
 FRAMES_PER_TICK = 4096
 
 
+def update_row(seq: int, u: list[float]) -> tuple:
+    """A state-update row (messages.UpdateRow) from offboard.frame_received's (x, y, z, vx, vy,
+    vz, phi, theta, psi, stationary)."""
+    return (seq, u[0], u[1], u[2], u[3], u[4], u[5], u[6], u[7], u[8], bool(u[9] > 0.5))
+
+
+def command_row(seq: int, c: np.ndarray) -> tuple:
+    """A command row (messages.CommandRow) from (c, p, q, r, mocap_ok)."""
+    c0, p, q, r, ok = c.tolist()
+    return (seq, min(max(c0, 0.0), msg.MAX_THRUST), p, q, r, ok > 0.5)
+
+
 def update_message(seq: int, u: list[float], lease: int) -> msg.StateUpdate:
-    """A state update from offboard.frame_received's (x, y, z, vx, vy, vz, phi, theta, psi,
-    stationary)."""
+    """A state update on a vehicle's own key (a live campaign's ground station sends these)."""
+    _, x, y, z, vx, vy, vz, phi, theta, psi, still = update_row(seq, u)
     return msg.StateUpdate(
-        seq=seq, x=u[0], y=u[1], z=u[2], vx=u[3], vy=u[4], vz=u[5],
-        phi=u[6], theta=u[7], psi=u[8], stationary=bool(u[9] > 0.5), lease=lease,
+        seq=seq, x=x, y=y, z=z, vx=vx, vy=vy, vz=vz, phi=phi, theta=theta, psi=psi,
+        stationary=still, lease=lease,
     )  # fmt: skip
 
 
 def command_message(seq: int, c: np.ndarray, lease: int) -> msg.Command:
-    """A command from (c, p, q, r, mocap_ok), stamped with the sender's clock for latency."""
+    """A command on a vehicle's own key, stamped with the sender's clock for latency."""
+    _, c0, p, q, r, ok = command_row(seq, c)
     return msg.Command(
-        seq=seq,
-        c=float(min(max(c[0], 0.0), msg.MAX_THRUST)),
-        p=float(c[1]),
-        q=float(c[2]),
-        r=float(c[3]),
-        mocap_ok=bool(c[4] > 0.5),
-        sent_ns=time.time_ns(),
-        lease=lease,
+        seq=seq, c=c0, p=p, q=q, r=r, mocap_ok=ok, sent_ns=time.time_ns(), lease=lease
     )
+
+
+class Outbox:
+    """The station's batches to one vehicle process: commands and state updates."""
+
+    def __init__(self, session, arena: str, source: str, lease: int):
+        self.n_cmd = self.n_upd = 0  # batches sent: their sequence numbers
+
+        def commands(ids: list[str], rows: list, made_ns: int) -> bytes:
+            self.n_cmd += 1  # sent_ns: the sender's clock, for latency measurement only
+            b = msg.CommandBatch(self.n_cmd, ids, rows, sent_ns=made_ns, lease=lease)
+            return msg.encode(b)
+
+        def updates(ids: list[str], rows: list, made_ns: int) -> bytes:
+            self.n_upd += 1
+            return msg.encode(msg.UpdateBatch(self.n_upd, ids, rows, lease=lease))
+
+        pub = zs.command_publisher(session, keys.batch(arena, source, "cmd"))
+        self.cmd = BatchSender(pub, commands)
+        self.upd = BatchSender(
+            zs.data_publisher(session, keys.batch(arena, source, "update")), updates
+        )
+
+    def flush(self, now: float) -> None:
+        self.upd.flush(now)
+        self.cmd.flush(now)
+
+    def undeclare(self) -> None:
+        self.cmd.undeclare()
+        self.upd.undeclare()
 
 
 def other_grounds(session, arena: str) -> list[str]:
@@ -113,7 +152,9 @@ def run(
     # the mocap service's batches, not the per-vehicle keys: one decode per frame, and no
     # subscriber on the per-vehicle keys, so the mocap service does not publish them for us
     poses = zs.queue_subscriber(session, keys.batch(arena, keys.MOCAP_SOURCE, "mocap"), 4096)
-    tels = zs.queue_subscriber(session, keys.telemetry(arena, "*"), 16384)
+    # the vehicle processes' batches, not the per-vehicle keys, which they publish only for
+    # whoever subscribes to them
+    tels = zs.queue_subscriber(session, keys.batch(arena, "*", "telemetry"), 4096)
     alive = zs.liveliness_subscriber(session, keys.alive(arena, "vehicle", "*"))
     grounds = zs.liveliness_subscriber(session, keys.alive(arena, "offboard", "*"))
     faults = fault_board.FaultBoard(session, arena, serve=True, name=f"offboard {gid}")
@@ -121,18 +162,25 @@ def run(
     warm_up(g, frames, upd, due)
     warm_up_link()
 
+    outboxes: dict[str, Outbox] = {}  # vehicle process (source) -> its batches
+
     def attach(tr: Track) -> None:
-        if tr.cmd_pub is None:
-            tr.cmd_pub = LinkedPublisher(zs.command_publisher(session, keys.cmd(arena, tr.vid)))
-            tr.upd_pub = LinkedPublisher(zs.data_publisher(session, keys.update(arena, tr.vid)))
+        if tr.lease_pub is None:
+            tr.cmd_link, tr.upd_link = new_link(), new_link()
             tr.lease_pub = zs.data_publisher(session, keys.lease(arena, tr.vid))
             apply_faults(tr)
 
+    def outbox(source: str) -> Outbox:
+        box = outboxes.get(source)
+        if box is None:
+            box = outboxes[source] = Outbox(session, arena, source, g.token)
+        return box
+
     def apply_faults(tr: Track) -> None:
-        for ch, pub in (("cmd", tr.cmd_pub), ("data", tr.upd_pub)):
-            if pub is not None:
-                reset_link(pub.link)
-                set_link(pub.link, **faults.table.link_state(tr.vid, ch))
+        for ch, link in (("cmd", tr.cmd_link), ("data", tr.upd_link)):
+            if link is not None:
+                reset_link(link)
+                set_link(link, **faults.table.link_state(tr.vid, ch))
 
     stop = SignalStop()
     freeze_gc()
@@ -195,16 +243,20 @@ def run(
                     losses[tr.vid] = lost
             while (s := tels.try_recv()) is not None:
                 try:
-                    tel = msg.decode(s.payload.to_bytes(), msg.Telemetry)
-                except msg.RejectedMessage:
+                    source = keys.parse_batch(s.key_expr, arena)[0]
+                    tb = msg.decode(s.payload.to_bytes(), msg.TelemetryBatch)
+                except (ValueError, msg.RejectedMessage):
                     rejected += 1
                     continue
-                # a new one is discovered by its telemetry; one whose token went is heard again
-                # only if its telemetry outlives the token (Ground.heard, TOKEN_GRACE)
-                tr = g.heard(
-                    tel.id, tel.phase, tel.reason, t, tel.owner, tel.lease_epoch, tel.lease_tag
-                )
-                attach(tr)
+                for tel in tb.rows:
+                    # a new one is discovered by its telemetry; one whose token went is heard
+                    # again only if its telemetry outlives the token (Ground.heard, TOKEN_GRACE)
+                    tr = g.heard(
+                        tel.id, tel.phase, tel.reason, t, tel.owner, tel.lease_epoch,
+                        tel.lease_tag, source,
+                    )  # fmt: skip
+                    if tr is not None:
+                        attach(tr)
             n = 0
             tracks = g.tracks
             while n < FRAMES_PER_TICK - 256 and (s := poses.try_recv()) is not None:
@@ -230,32 +282,29 @@ def run(
                 g.ingest(frames, n, t, upd, due)
                 for j in np.flatnonzero(due[:n]):
                     tr = g.by_index[int(frames[j, 0])]
-                    if tr.upd_pub is not None and g.owned[tr.index]:
-                        seq = int(g.ob["upd_seq"][tr.index])
-                        u = update_message(seq, upd[j].tolist(), g.token)
-                        tr.upd_pub.put(msg.encode(u), now)
+                    if tr.source and g.owned[tr.index]:
+                        row = update_row(int(g.ob["upd_seq"][tr.index]), upd[j].tolist())
+                        outbox(tr.source).upd.add(tr.vid, row, tr.upd_link, now)
                         n_upd += 1
             if k % STAGES_EVERY == 1:
                 g.update_stages(t)
             for tr, c in g.step_commands(t):
-                if tr.cmd_pub is not None:
-                    cm = command_message(int(g.ob["cmd_seq"][tr.index]), c, g.token)
-                    tr.cmd_pub.put(msg.encode(cm), now)
+                if tr.source:
+                    row = command_row(int(g.ob["cmd_seq"][tr.index]), c)
+                    outbox(tr.source).cmd.add(tr.vid, row, tr.cmd_link, now)
                     n_cmd += 1
-            for tr in g.by_index:  # delayed (degraded-link) messages that are due
-                if tr.cmd_pub is not None:
-                    tr.cmd_pub.pump(now)
-                    tr.upd_pub.pump(now)
+            for box in outboxes.values():  # this tick's rows and delayed ones now due
+                box.flush(now)
             if duration and t - 1.0 >= duration:
                 break
     finally:
         stop.restore()
-        undeclare_quietly(token, grounds)
+        undeclare_quietly(token, grounds, *outboxes.values())
         faults.close()
         session.close()
         print(
             f"arena offboard {gid}: stopped, {n_cmd} commands, {n_upd} updates, "
-            f"{rejected} rejected",
+            f"{rejected} rejected, {g.foreign_rows} refused (from another vehicle process)",
             file=log,
             flush=True,
         )

@@ -182,7 +182,7 @@ class FlightWatch:
 
         self.arena = arena
         self.session = zs.open_session(connect=[endpoint], timeout_ms=5000, credential=credential)
-        self.sub = zs.latest_subscriber(self.session, keys.telemetry(arena, "*"), 4096)
+        self.sub = zs.latest_subscriber(self.session, keys.batch(arena, "*", "telemetry"), 4096)
         self.phase: dict[str, str] = {}
 
     def others(self) -> list[str]:
@@ -199,10 +199,11 @@ class FlightWatch:
 
         while (s := self.sub.try_recv()) is not None:
             try:
-                tel = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+                tb = msg.decode(s.payload.to_bytes(), msg.TelemetryBatch)
             except msg.RejectedMessage:
                 continue
-            self.phase[tel.id] = tel.phase
+            for tel in tb.rows:
+                self.phase[tel.id] = tel.phase
         return sum(p == "offboard" for p in self.phase.values())
 
     def close(self) -> None:

@@ -1,8 +1,9 @@
 """`arena record`: the flight recorder, a Zenoh client like any other (role recorder).
 
-It subscribes to every vehicle's telemetry, commands and state updates, the vehicle processes'
-truth batches, the mocap service's batches, the fault events and the liveliness tokens,
-and writes them as they come into one MCAP file (channels.flight_log), with a
+It subscribes to the vehicle processes' telemetry and truth batches, the ground station's command
+and update batches, every vehicle's own command and update keys (any other client's), the mocap
+service's batches, the fault events and the liveliness tokens, and writes them as they come into
+one MCAP file (channels.flight_log), with a
 ``foxglove.PoseInFrame`` channel per vehicle drawn from its true pose at POSE_RATE (20 Hz; the
 truth batches keep all 200 Hz).
 
@@ -13,9 +14,11 @@ truth batches keep all 200 Hz).
   a command's send time), mapped onto the wall clock by its offset at the first message of that
   clock (re-anchored if the clock restarts); a message without a stamp is logged at arrival.
   Publish time is the arrival.
-- The per-vehicle truth and mocap keys are not subscribed: the batches carry the same poses, and
-  a subscriber there would make every vehicle process and the mocap service publish each vehicle
-  on its own key as well.
+- The per-vehicle telemetry, truth and mocap keys are not subscribed: the batches carry the
+  same messages, and a subscriber there would make every vehicle process and the mocap service
+  publish each vehicle on its own key as well. Each row of a telemetry batch is written on its
+  vehicle's own telemetry channel (``arena/<arena>/vehicle/<id>/telemetry``), as if it had come
+  on its key; command and update batches are written as they came, on their batch channels.
 - Leases are never read (their tokens are the owners' secrets) and the lease fields of commands
   and updates are written as 0.
 - Per channel it counts sequence gaps (a message the arena sent that the recorder did not get).
@@ -83,6 +86,9 @@ KINDS = {
 _DECODERS = {k: msgspec.msgpack.Decoder(t) for k, t in KINDS.items()}
 _TRUTH = msgspec.msgpack.Decoder(msg.TruthBatch)
 _MOCAP = msgspec.msgpack.Decoder(msg.MocapBatch)
+_TELEMETRY = msgspec.msgpack.Decoder(msg.TelemetryBatch)
+_BATCHES = {"cmd": msgspec.msgpack.Decoder(msg.CommandBatch),
+            "update": msgspec.msgpack.Decoder(msg.UpdateBatch)}  # fmt: skip
 
 
 class Recorder:
@@ -97,12 +103,13 @@ class Recorder:
         self.t_start = time.monotonic()
         self.closing = False
         ids = sorted(self.only) if self.only else [keys.WILD]
-        exprs = [
-            keys.batch(arena, keys.WILD, "truth"),
+        exprs = [keys.batch(arena, keys.WILD, leaf) for leaf in ("truth", "telemetry", "cmd")]
+        exprs += [
+            keys.batch(arena, keys.WILD, "update"),
             keys.batch(arena, keys.MOCAP_SOURCE, "mocap"),
         ]
         for vid in ids:
-            exprs += [keys.telemetry(arena, vid), keys.cmd(arena, vid), keys.update(arena, vid)]
+            exprs += [keys.cmd(arena, vid), keys.update(arena, vid)]
         exprs.append(keys.fault(arena, keys.WILD, keys.WILD))
         self.subs = [zs.queue_subscriber(session, e, QUEUE) for e in exprs]
         self.alive = zs.liveliness_subscriber(session, keys.alive(arena, keys.WILD, keys.WILD))
@@ -134,10 +141,21 @@ class Recorder:
             route = self._routes[key] = _route(key)
         kind, name = route
         try:
-            if kind == "telemetry":
-                m = _DECODERS[kind].decode(payload)
+            if kind == "telemetry batch":
+                self._telemetry(_TELEMETRY.decode(payload), arrival)
+                return
+            if kind == "cmd batch" or kind == "update batch":
+                m = _BATCHES[kind.split()[0]].decode(payload)
+                if self.only is not None:
+                    keep = [i for i, v in enumerate(m.ids) if v in self.only]
+                    ids, rows = [m.ids[i] for i in keep], [m.rows[i] for i in keep]
+                    m = msgspec.structs.replace(m, ids=ids, rows=rows)
                 self.stats.seq(key, m.seq)
-                log_ns = self.clocks["vehicle", name].log_ns(int(m.t * 1e9), arrival)
+                m = msgspec.structs.replace(m, lease=0)  # the owner's secret stays out
+                sent = getattr(m, "sent_ns", 0)
+                log_ns = sent if sent > 0 else arrival
+                if not m.ids:
+                    return
             elif kind == "cmd" or kind == "update":
                 # the owner's secret stays out
                 m = msgspec.structs.replace(_DECODERS[kind].decode(payload), lease=0)
@@ -171,6 +189,18 @@ class Recorder:
             return
         self.log.write(key, m, log_ns, arrival)
         self.stats.written[key] += 1
+
+    def _telemetry(self, b: msg.TelemetryBatch, arrival: int) -> None:
+        """Each row on its vehicle's own telemetry channel."""
+        root = keys.arena_root(self.arena)
+        for m in b.rows:
+            if self.only is not None and m.id not in self.only:
+                continue
+            topic = f"{root}/vehicle/{m.id}/telemetry"
+            self.stats.seq(topic, m.seq)
+            log_ns = self.clocks["vehicle", m.id].log_ns(int(m.t * 1e9), arrival)
+            self.log.write(topic, m, log_ns, arrival)
+            self.stats.written[topic] += 1
 
     def _poses(self, m: msg.TruthBatch, log_ns: int) -> None:
         every = int(1e9 / POSE_RATE)
@@ -214,7 +244,8 @@ class Recorder:
 
 
 def _route(key: str) -> tuple[str | None, str]:
-    """What a key carries: (telemetry | cmd | update, vehicle id), (truth, source), (mocap, ""),
+    """What a key carries: (telemetry | cmd | update, vehicle id), (truth | telemetry batch |
+    cmd batch | update batch, source), (mocap, ""),
     (fault, ""), or (None, "") for anything else."""
     parts = key.split("/")
     if len(parts) == 5 and parts[2] == "vehicle" and parts[4] in KINDS:
@@ -224,6 +255,8 @@ def _route(key: str) -> tuple[str | None, str]:
             return "truth", parts[3]
         if parts[4] == "mocap":
             return "mocap", ""
+        if parts[4] in ("telemetry", "cmd", "update"):
+            return f"{parts[4]} batch", parts[3]
     if len(parts) >= 3 and parts[2] == "fault":
         return "fault", ""
     return None, ""

@@ -113,7 +113,7 @@ class Replay:
         if not self.arena.startswith(PREFIX):
             raise UsageError(f"--arena {arena}: a replay's arena must start with {PREFIX!r}")
         self.tokens: dict[str, zenoh.LivelinessToken] = {}
-        self.truth_seq = 0
+        self.truth_seq = self.tel_seq = 0
         self.put = 0
 
     def key(self, topic: str) -> str:
@@ -173,6 +173,10 @@ class Replay:
             self._alive(vid)
             tel = _telemetry(vid, m, self.put)
             self.session.put(keys.telemetry(self.arena, vid), msg.encode(tel))
+            self._telemetry(tel)
+        elif isinstance(m, msg.Telemetry):  # on its own key (below), and as a process's batch
+            self.session.put(key, msg.encode(m))
+            self._telemetry(m)
         elif isinstance(m, faults.Fault | faults.Clear):
             self.session.put(key, faults.encode(m))
         elif isinstance(m, msgspec.Struct) and not isinstance(m, fl.Trial | msg.Transition):
@@ -180,6 +184,12 @@ class Replay:
         else:
             return
         self.put += 1
+
+    def _telemetry(self, tel: msg.Telemetry) -> None:
+        """A vehicle's telemetry as the batch of its process, which the dashboard reads."""
+        self.tel_seq += 1
+        batch = msg.TelemetryBatch(seq=self.tel_seq, rows=[tel])
+        self.session.put(keys.batch(self.arena, tel.id, "telemetry"), msg.encode(batch))
 
     def _alive(self, vid: str) -> None:
         k = keys.alive(self.arena, "vehicle", vid)

@@ -3,16 +3,18 @@
 A thin shell around :mod:`vehicle.host`, the records and compiled calls the lockstep simulator
 uses too. Each 1.25 ms step reads as
 
-* **inputs**: state updates drained from a Zenoh ring (commands are latched earlier, as they
-  arrive, by the subscriber's callback: a radio-receive interrupt);
+* **inputs**: the state updates that arrived since the last step (commands are latched earlier,
+  as they arrive, by the subscriber's callback: a radio-receive interrupt);
 * **step**: one compiled call steps every hosted vehicle (firmware, then plant);
-* **outputs**: truth at 200 Hz for the mocap service (one TruthBatch for all hosted vehicles;
-  the per-vehicle truth keys only while someone subscribes to them), telemetry at exactly 30 Hz
-  per vehicle, staggered over the steps;
+* **outputs**: truth at 200 Hz for the mocap service and telemetry at exactly 30 Hz, each as one
+  batch for all hosted vehicles (channels.keys.batch, ``<source>`` the first hosted id), and on
+  the per-vehicle keys only while someone subscribes to them;
 * **faults and leases**: at 20 Hz, the fault table's link state and power cuts, and the lease
   requests of ground stations (a vehicle obeys only its owner: vehicle.host.grant).
 
-A payload that fails to decode is counted in ``rejected_decode``; the firmware counts NaN,
+Commands and state updates come in the ground station's batches for this process and on each
+vehicle's own keys (any other client), through the same checks. A payload that fails to decode
+is counted in ``rejected_decode``; the firmware counts NaN,
 out-of-range and stale values itself. Telemetry reports both latencies of the last command:
 publish -> accepted (``cmd_accept_ms``) and publish -> the end of the first step that used it
 (``cmd_latency_ms``).
@@ -20,6 +22,7 @@ publish -> accepted (``cmd_accept_ms``) and publish -> the end of the first step
 
 from __future__ import annotations
 
+import collections
 import math
 import sys
 import time
@@ -32,8 +35,9 @@ from arena.pads import spawn_position
 from channels import fault_board, keys
 from channels import messages as msg
 from channels import session as zs
+from channels.batch import BatchSender
 from channels.identity import id_number
-from channels.link import LinkedPublisher, LinkSet, reset_link, set_link
+from channels.link import LinkedPublisher, LinkSet, new_link, reset_link, set_link
 from channels.link import warm_up as warm_up_link
 from channels.runtime import Pacer, SignalStop, freeze_gc, realtime, rt_priority, undeclare_quietly
 from vehicle import firmware, host
@@ -44,7 +48,9 @@ from vehicle.phases import IDLE, PHASES, REASONS
 TRUTH_EVERY = 4  # steps: 200 Hz
 TEL_CYCLE = 80  # steps in which each vehicle sends TEL_PER_CYCLE telemetry messages
 TEL_PER_CYCLE = 3  # 30 Hz per vehicle (800 Hz / 30 is not an integer)
-MATCH_EVERY = 200  # steps (0.25 s): re-check which per-vehicle truth keys have a subscriber
+TEL_STEPS = frozenset(j * TEL_CYCLE // TEL_PER_CYCLE for j in range(TEL_PER_CYCLE))
+"""The steps of a cycle that send the telemetry batch (every hosted vehicle)."""
+MATCH_EVERY = 200  # steps (0.25 s): re-check which per-vehicle keys have a subscriber
 FAULT_EVERY = 40  # steps: 20 Hz
 TELEMETRY_TRANSITIONS = 8  # the newest supervisor transitions carried by each telemetry message
 UPDATES_PER_STEP = 256  # state updates taken into one step at most
@@ -76,17 +82,6 @@ class Hosted:
     t_granted: float = -math.inf  # when (own clock)
     refused: int = 0  # lease requests refused (another owner is alive)
     firmware: str = "paper"  # its firmware profile (vehicle.config.PROFILES)
-
-
-def telemetry_schedule(k: int) -> list[list[int]]:
-    """For each step of an 80-step cycle, the hosted vehicles whose telemetry is due: each vehicle
-    exactly 3 times per 80 steps (30 Hz at 800 Hz), evenly spaced, the K vehicles staggered."""
-    sched: list[list[int]] = [[] for _ in range(TEL_CYCLE)]
-    for i in range(k):
-        off = (i * TEL_CYCLE) // max(k, 1)
-        for j in range(TEL_PER_CYCLE):
-            sched[(off + (j * TEL_CYCLE) // TEL_PER_CYCLE) % TEL_CYCLE].append(i)
-    return sched
 
 
 def telemetry(
@@ -178,7 +173,6 @@ class VehicleProcess:
         self.uncalibrated = list(range(k))  # vehicles whose gyro has not yet taken its bias
         self.alive = np.ones(k, dtype=np.bool_)
         self.alive_all = True
-        self.live_idx = list(range(k))  # the hosted vehicles still alive, as a Python list
         self.hosted = [
             Hosted(vid, i, firmware=PROFILES[int(self.fp["profile"][i])])
             for i, vid in enumerate(ids)
@@ -187,14 +181,19 @@ class VehicleProcess:
         self.memory = LearntMemory(arena, ids, self.fw, log) if learning else None
         self.steps = 0  # steps done (the command callback reads it for t)
         self.pending: list = []  # (hosted, sent_ns) of commands accepted since the last step
+        # (index, lease, messages.UpdateRow) of the updates arrived since the last step, as the
+        # subscribers' callbacks append them (a deque: appended and popped from two threads)
+        self.upd_in: collections.deque = collections.deque()
         self.upds = host.UPDATE_ROW.new(UPDATES_PER_STEP)
         self.n_upd = 0
         self.truth_buf = np.zeros((k, host.TRUTH_COLS))
         self.tel_row = host.TELEMETRY_ROW.new(1)
-        self.tel_sched = telemetry_schedule(k)
         self.listened: list[int] = []  # vehicles whose per-vehicle truth key has a subscriber
-        self.batch_seq = 0
+        self.tel_listened: list[int] = []  # ... whose per-vehicle telemetry key has one
+        self.batch_seq = self.tel_batch_seq = 0
+        self.index = {vid: i for i, vid in enumerate(ids)}
         self.links = LinkSet()
+        self.tel_links = [new_link() for _ in ids]  # data-channel faults, both ways
         self.cmd_subs, self.upd_subs, self.truth_pubs, self.tokens = [], [], [], []
         self.lease_subs = []
         self.owners_alive: set[str] = set()  # ground stations whose token is alive
@@ -202,17 +201,31 @@ class VehicleProcess:
             self.cmd_subs.append(
                 zs.callback_subscriber(session, keys.cmd(arena, h.vid), self._on_command(h))
             )
-            self.upd_subs.append(zs.latest_subscriber(session, keys.update(arena, h.vid), 16))
+            self.upd_subs.append(
+                zs.callback_subscriber(session, keys.update(arena, h.vid), self._on_update(h))
+            )
             self.lease_subs.append(zs.latest_subscriber(session, keys.lease(arena, h.vid), 4))
             self.truth_pubs.append(zs.stream_publisher(session, keys.truth(arena, h.vid)))
             self.links.add(
                 h.vid,
                 "telemetry",
-                LinkedPublisher(zs.stream_publisher(session, keys.telemetry(arena, h.vid))),
+                LinkedPublisher(
+                    zs.stream_publisher(session, keys.telemetry(arena, h.vid)),
+                    link=self.tel_links[h.index],
+                ),
             )
             self.tokens.append(zs.declare_alive(session, keys.alive(arena, "vehicle", h.vid)))
         self.tel_pubs = [self.links.get(vid, "telemetry") for vid in ids]
-        self.batch_pub = zs.stream_publisher(session, keys.batch(arena, ids[0], "truth"))
+        source = ids[0]
+        self.batch_pub = zs.stream_publisher(session, keys.batch(arena, source, "truth"))
+        self.tel_batch = BatchSender(
+            zs.stream_publisher(session, keys.batch(arena, source, "telemetry")),
+            self._telemetry_batch,
+        )
+        self.batch_subs = [
+            zs.callback_subscriber(session, keys.batch(arena, source, "cmd"), self._on_commands),
+            zs.callback_subscriber(session, keys.batch(arena, source, "update"), self._on_updates),
+        ]
         self.owner_watch = zs.liveliness_subscriber(session, keys.alive(arena, "offboard", "*"))
         powered = {h.vid: h for h in self.hosted}
         self.faults = fault_board.FaultBoard(
@@ -224,8 +237,6 @@ class VehicleProcess:
         )
 
     def _on_command(self, h: Hosted):
-        i, fw, fp, alive = h.index, self.fw, self.fp, self.alive
-
         def on_cmd(sample) -> None:
             # Zenoh's network thread, as the sample arrives: validate and latch now, holding the
             # GIL, so never in the middle of a compiled step. t is the step that will use it.
@@ -234,42 +245,80 @@ class VehicleProcess:
             except msg.RejectedMessage:
                 h.rejected_decode += 1
                 return
-            if not alive[i]:
-                return  # powered off (kill fault): the radio is dead too
-            if not fw["poweron_cal_done"][i]:
-                h.held_cmds += 1  # calibrating on the floor: not yet
-                return
-            t = self.steps * host.DT
-            ok = host.accept_command(fw, fp, i, c.lease, c.seq, c.c, c.p, c.q, c.r, c.mocap_ok, t)
-            if ok and c.sent_ns > 0:
-                h.cmd_accept_ms = (time.time_ns() - c.sent_ns) / 1e6
-                self.pending.append((h, c.sent_ns))  # after the latch: see step()
+            self._latch(h, c.lease, (c.seq, c.c, c.p, c.q, c.r, c.mocap_ok), c.sent_ns)
 
         return on_cmd
 
+    def _on_commands(self, sample) -> None:
+        """A command batch of the ground station: each row as its vehicle's own command."""
+        try:
+            b = msg.decode(sample.payload.to_bytes(), msg.CommandBatch)
+        except msg.RejectedMessage:
+            self.hosted[0].rejected_decode += 1
+            return
+        for vid, row in zip(b.ids, b.rows, strict=True):
+            i = self.index.get(vid)
+            if i is not None:  # another process's vehicle: not addressed to us
+                self._latch(self.hosted[i], b.lease, row, b.sent_ns)
+
+    def _latch(self, h: Hosted, lease: int, row: tuple, sent_ns: int) -> None:
+        """One command (messages.CommandRow) to vehicle h, from any path, latched for the next
+        step if the firmware accepts it (its owner's lease, fresh, in range)."""
+        i, fw = h.index, self.fw
+        if not self.alive[i]:
+            return  # powered off (kill fault): the radio is dead too
+        if not fw["poweron_cal_done"][i]:
+            h.held_cmds += 1  # calibrating on the floor: not yet
+            return
+        seq, c, p, q, r, mocap_ok = row
+        t = self.steps * host.DT
+        if host.accept_command(fw, self.fp, i, lease, seq, c, p, q, r, mocap_ok, t) and sent_ns > 0:
+            h.cmd_accept_ms = (time.time_ns() - sent_ns) / 1e6
+            self.pending.append((h, sent_ns))  # after the latch: see step()
+
+    def _on_update(self, h: Hosted):
+        def on_update(sample) -> None:
+            try:
+                u = msg.decode(sample.payload.to_bytes(), msg.StateUpdate)
+            except msg.RejectedMessage:
+                h.rejected_decode += 1
+                return
+            if self.alive[h.index]:
+                row = (u.seq, u.x, u.y, u.z, u.vx, u.vy, u.vz, u.phi, u.theta, u.psi, u.stationary)
+                self.upd_in.append((h.index, u.lease, row))
+
+        return on_update
+
+    def _on_updates(self, sample) -> None:
+        """An update batch of the ground station: each row queued for its vehicle's next step."""
+        try:
+            b = msg.decode(sample.payload.to_bytes(), msg.UpdateBatch)
+        except msg.RejectedMessage:
+            self.hosted[0].rejected_decode += 1
+            return
+        for vid, row in zip(b.ids, b.rows, strict=True):
+            i = self.index.get(vid)
+            if i is not None and self.alive[i]:
+                self.upd_in.append((i, b.lease, row))
+
     # ------------------------------------------------------------------------ one step
     def inputs(self) -> None:
-        """State updates waiting for the live vehicles into the step's update rows."""
+        """The state updates arrived for the live vehicles into the step's update rows."""
         n = 0
-        upds = self.upds
-        for i in self.live_idx:
-            h = self.hosted[i]
-            sub = self.upd_subs[i]
-            while n < UPDATES_PER_STEP and (s := sub.try_recv()) is not None:
-                try:
-                    u = msg.decode(s.payload.to_bytes(), msg.StateUpdate)
-                except msg.RejectedMessage:
-                    h.rejected_decode += 1
-                    continue
-                row = upds[n]
-                row["index"] = i
-                row["lease"] = u.lease
-                row["seq"] = u.seq
-                row["x"], row["y"], row["z"] = u.x, u.y, u.z
-                row["vx"], row["vy"], row["vz"] = u.vx, u.vy, u.vz
-                row["phi"], row["theta"], row["psi"] = u.phi, u.theta, u.psi
-                row["stationary"] = u.stationary
-                n += 1
+        upds, q, alive = self.upds, self.upd_in, self.alive
+        while q and n < UPDATES_PER_STEP:
+            i, lease, (seq, x, y, z, vx, vy, vz, phi, theta, psi, still) = q.popleft()
+            if not alive[i]:
+                continue
+            row = upds[n]
+            row["index"] = i
+            row["lease"] = lease
+            row["seq"] = seq
+            row["x"], row["y"], row["z"] = x, y, z
+            row["vx"], row["vy"], row["vz"] = vx, vy, vz
+            row["phi"], row["theta"], row["psi"] = phi, theta, psi
+            row["stationary"] = still
+            n += 1
         self.n_upd = n
 
     def step(self, t: float) -> None:
@@ -298,14 +347,30 @@ class VehicleProcess:
             self.listened = [
                 i for i in range(self.k) if alive[i] and zs.matching(self.truth_pubs[i])
             ]
-        t = (steps - 1) * host.DT
-        for i in self.tel_sched[steps % TEL_CYCLE]:
-            if alive[i]:
-                h = self.hosted[i]
-                h.tel_seq += 1
-                tel = telemetry(h, self.fw, t, steps, late, self.tel_row)
-                self.tel_pubs[i].put(msg.encode(tel), now)
+            self.tel_listened = [
+                i for i in range(self.k) if zs.matching(self.tel_pubs[i].publisher)
+            ]
+        if steps % TEL_CYCLE in TEL_STEPS:
+            self._telemetry((steps - 1) * host.DT, steps, late, now)
+        self.tel_batch.flush(now)  # this step's rows, and delayed (degraded-link) ones now due
         self.links.pump(now)
+
+    def _telemetry(self, t: float, steps: int, late: int, now: float) -> None:
+        """Every live vehicle's telemetry: into the batch, and on its own key if someone
+        listens."""
+        tels = {}
+        for h in self.hosted:
+            if self.alive[h.index]:
+                h.tel_seq += 1
+                tel = tels[h.index] = telemetry(h, self.fw, t, steps, late, self.tel_row)
+                self.tel_batch.add(h.vid, tel, self.tel_links[h.index], now)
+        for i in self.tel_listened:
+            if i in tels:
+                self.tel_pubs[i].put(msg.encode(tels[i]), now)
+
+    def _telemetry_batch(self, ids: list[str], rows: list[msg.Telemetry], made_ns: int) -> bytes:
+        self.tel_batch_seq += 1
+        return msg.encode(msg.TelemetryBatch(seq=self.tel_batch_seq, rows=rows))
 
     def _truth(self, t_state: float) -> None:
         host.pack_truth(self.ps, self.truth_buf)
@@ -363,9 +428,9 @@ class VehicleProcess:
         fault cuts both ways) and its power."""
         table = self.faults.table
         for h in self.hosted:
-            pub = self.links.get(h.vid, "telemetry")
-            reset_link(pub.link)
-            set_link(pub.link, **table.link_state(h.vid, "data"))
+            link = self.tel_links[h.index]  # the batch's row and the vehicle's own key
+            reset_link(link)
+            set_link(link, **table.link_state(h.vid, "data"))
             killed = table.any("kill", h.vid)
             if h.alive == killed:  # power cut, or the cut cleared / expired
                 self._power(h, on=not killed, t=t)
@@ -374,7 +439,6 @@ class VehicleProcess:
         i = h.index
         h.alive = self.alive[i] = on
         self.alive_all = bool(self.alive.all())
-        self.live_idx = [j for j in range(self.k) if self.alive[j]]
         if not on:
             host.power_off(self.fw, i)
             self.tokens[i].undeclare()
@@ -382,8 +446,6 @@ class VehicleProcess:
                 self.uncalibrated.remove(i)
             print(f"arena vehicle: {h.vid} killed by fault", file=self.log, flush=True)
             return
-        while self.upd_subs[i].try_recv() is not None:  # queued while it was off
-            pass
         host.power_on(self.fw, self.ps, self.pp, i, t)
         self.uncalibrated.append(i)
         h.held_cmds, h.n_transitions, h.transitions = 0, -1, []

@@ -71,8 +71,8 @@ def publisher(port: int, n: int, tel_hz: float, truth_hz: float, seconds: float)
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     s = zs.open_session("router", listen=[f"tcp/127.0.0.1:{port}"])
     ids = [f"b{i:02d}" for i in range(n)]
-    tel_pubs = [s.declare_publisher(keys.telemetry("fma", v)) for v in ids]
-    # one vehicle process hosting all n: the batched truth the dashboard subscribes to
+    # one vehicle process hosting all n: the batched telemetry and truth the dashboard reads
+    tel_pub = s.declare_publisher(keys.batch("fma", ids[0], "telemetry"))
     tru_pub = s.declare_publisher(keys.batch("fma", ids[0], "truth"))
     print("publisher ready", flush=True)
     t0 = time.monotonic()
@@ -95,19 +95,21 @@ def publisher(port: int, n: int, tel_hz: float, truth_hz: float, seconds: float)
             sent += n
         if now >= next_tel:
             next_tel += 1.0 / tel_hz
-            for i, p in enumerate(tel_pubs):
+            tels = []
+            for i in range(n):
                 a = 0.4 * t + 2 * math.pi * i / n
                 r = 1.0 + 3.0 * (i % 5) / 5
                 # every 10th vehicle cycles through the fail-safe phases, 2 s each
                 phase = PHASE_CYCLE[int(t / 2 + i) % 5] if i % 10 == 0 else "offboard"
-                p.put(msg.encode(msg.Telemetry(
+                tels.append(msg.Telemetry(
                     seq=seq, id=ids[i], t=t, phase=phase, reason="mocap_lost", x=r * math.cos(a),
                     y=r * math.sin(a), z=1.0 + (i % 7) * 0.8, vx=0.4 * r, vy=0.0, vz=0.0,
                     phi=0.05, theta=0.04, psi=a, cmd_age=0.012, update_age=0.06, mocap_ok=True,
                     rejected_cmd=0, rejected_update=0, rejected_decode=0, stale_cmd=0, steps=seq,
                     late_steps=0,
-                )))  # fmt: skip
-                sent += 1
+                ))  # fmt: skip
+            tel_pub.put(msg.encode(msg.TelemetryBatch(seq=seq, rows=tels)))
+            sent += n
         seq += 1
         time.sleep(max(0.0, min(next_truth, next_tel) - time.monotonic()))
     print(f"publisher sent {sent / (time.monotonic() - t0):.0f} msg/s", flush=True)
@@ -294,7 +296,7 @@ def live(a: argparse.Namespace) -> None:
         flush=True,
     )
     try:
-        ids = arena.start_fleet(a.vehicles, "circle", per_process=k, truth=False)
+        ids = arena.start_fleet(a.vehicles, "circle", per_process=k, truth=False, batched=True)
         t0 = time.monotonic()
         arena.wait(lambda: arena.all_flying(ids, 0.5), 120.0, "fleet flying")
         print(f"fleet airborne after {time.monotonic() - t0:.0f} s", flush=True)

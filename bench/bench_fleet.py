@@ -87,7 +87,7 @@ def run_one(n: int, per_process: int, seconds: float, mission: str, verbose: boo
     arena = LiveArena(Path(tempfile.mkdtemp(prefix="bench-fleet-")))
     row = {"n": n, "k": per_process, "procs": -(-n // per_process)}
     try:
-        ids = arena.start_fleet(n, mission, per_process=per_process, truth=False)
+        ids = arena.start_fleet(n, mission, per_process=per_process, truth=False, batched=True)
         t0 = time.monotonic()
         try:
             arena.wait(lambda: arena.all_flying(ids, 0.5), 90.0, "fleet flying")

@@ -147,7 +147,7 @@ def run_one(n: int, k: int, seconds: float, probe_s: float, mission: str) -> dic
         # process's network thread would, without an 800 Hz loop beside it
         observe = arena.observe
         arena.observe = lambda truth: (realtime(rt_priority() // 2), observe(truth))
-        ids = arena.start_fleet(n, mission, per_process=k, truth=False)
+        ids = arena.start_fleet(n, mission, per_process=k, truth=False, batched=True)
         arena.wait(lambda: arena.all_flying(ids, 0.5), 120.0, "fleet flying")
         time.sleep(2.0)  # every vehicle past its take-off ramp
         arena.pump()

@@ -134,7 +134,7 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="profile-fleet-"))
     arena = LiveArena(tmp)
     try:
-        ids = arena.start_fleet(a.vehicles, a.mission, per_process=k, truth=False)
+        ids = arena.start_fleet(a.vehicles, a.mission, per_process=k, truth=False, batched=True)
         try:
             arena.wait(lambda: arena.all_flying(ids, 0.5), 90.0, "fleet flying")
             flying = "every vehicle in offboard flight"

@@ -101,7 +101,7 @@ def _everyone() -> list[Allow]:
 def _observe() -> list[Allow]:
     return subscribe(
         keys.telemetry(A, W), keys.truth(A, W), keys.mocap(A, W), keys.batch(A, W, "truth"),
-        keys.batch(A, keys.MOCAP_SOURCE, "mocap"),
+        keys.batch(A, keys.MOCAP_SOURCE, "mocap"), keys.batch(A, W, "telemetry"),
     )  # fmt: skip
 
 
@@ -119,7 +119,9 @@ def permissions(c: Credential) -> list[Allow]:
     if c.role == "vehicle":
         for vid in c.ids:
             out += subscribe(keys.cmd(A, vid), keys.update(A, vid), keys.lease(A, vid))
+            out += subscribe(keys.batch(A, vid, "cmd"), keys.batch(A, vid, "update"))
             out += publish(keys.telemetry(A, vid), keys.truth(A, vid), keys.batch(A, vid, "truth"))
+            out += publish(keys.batch(A, vid, "telemetry"))
             out += token(keys.alive(A, "vehicle", vid))
     elif c.role == "mocap":
         out += subscribe(keys.batch(A, W, "truth"))
@@ -128,12 +130,15 @@ def permissions(c: Credential) -> list[Allow]:
         out += serve(keys.faults(A))
     elif c.role == "ground":
         out += subscribe(keys.batch(A, keys.MOCAP_SOURCE, "mocap"), keys.telemetry(A, W))
+        out += subscribe(keys.batch(A, W, "telemetry"))
         out += publish(keys.cmd(A, W), keys.update(A, W), keys.lease(A, W))
+        out += publish(keys.batch(A, W, "cmd"), keys.batch(A, W, "update"))
         out += token(keys.alive(A, "offboard", W))
         out += serve(keys.faults(A))
     elif c.role == "recorder":
         out += _observe()
         out += subscribe(keys.cmd(A, W), keys.update(A, W))
+        out += subscribe(keys.batch(A, W, "cmd"), keys.batch(A, W, "update"))
     elif c.role in ("observer", "operator"):
         out += _observe()
         out += subscribe(keys.replay(A, "state"))

@@ -81,7 +81,8 @@ STRUCTS: dict[str, type] = {
     k.__name__: k
     for k in (
         msg.Command, msg.StateUpdate, msg.MocapPose, msg.Truth, msg.TruthBatch, msg.MocapBatch,
-        msg.Telemetry, msg.Transition, faults.Fault, faults.Clear, Liveliness, Estimate, Trial,
+        msg.CommandBatch, msg.UpdateBatch, msg.Telemetry, msg.Transition, faults.Fault,
+        faults.Clear, Liveliness, Estimate, Trial,
     )
 }  # fmt: skip
 """Every Struct a recording holds, by its schema name (without SCHEMA_PREFIX)."""

@@ -14,6 +14,13 @@ Layout (``<arena>`` defaults to ``fma``)::
     arena/<arena>/alive/<role>/<id>       liveliness tokens
     arena/<arena>/batch/<source>/truth    vehicle process -> mocap service, all hosted (TruthBatch)
     arena/<arena>/batch/mocap/mocap       mocap service -> offboard, every visible (MocapBatch)
+    arena/<arena>/batch/<source>/telemetry  vehicle process -> anyone, all hosted (TelemetryBatch)
+    arena/<arena>/batch/<source>/cmd      offboard -> one vehicle process's vehicles (CommandBatch)
+    arena/<arena>/batch/<source>/update   offboard -> one vehicle process's vehicles (UpdateBatch)
+
+A vehicle process's ``<source>`` is its first hosted id. The batched keys carry what the
+per-vehicle keys carry, one message per tick for all of a process's vehicles; the per-vehicle
+keys stay, for any client that reads or commands one vehicle.
 
 Every chunk supplied by a caller is validated (letters, digits, ``_`` and ``-``, at most 64, the
 same rule as :data:`channels.messages.Id`), so a stray ``/``, ``*``, ``$`` or space can never
@@ -33,7 +40,7 @@ ROOT = "arena"
 LEAVES: frozenset[str] = frozenset({"cmd", "update", "lease", "telemetry", "truth", "events"})
 """The per-vehicle channels."""
 
-BATCH_LEAVES: frozenset[str] = frozenset({"truth", "mocap"})
+BATCH_LEAVES: frozenset[str] = frozenset({"truth", "mocap", "telemetry", "cmd", "update"})
 """The batched channels: one message per tick for many vehicles (the per-vehicle keys stay)."""
 
 MOCAP_SOURCE = "mocap"
@@ -188,6 +195,14 @@ def parse(key: object, arena: str | None = None) -> tuple[str, str]:
     if len(parts) == 4 and parts[2] == "mocap":
         return parts[3], "mocap"
     raise ValueError(f"not a vehicle or mocap key: {str(key)!r}")
+
+
+def parse_batch(key: object, arena: str | None = None) -> tuple[str, str]:
+    """Return ``(source, leaf)`` of a concrete batch key; ValueError otherwise."""
+    parts = _chunks(key, arena)
+    if len(parts) == 5 and parts[2] == "batch" and parts[4] in BATCH_LEAVES:
+        return parts[3], parts[4]
+    raise ValueError(f"not a batch key: {str(key)!r}")
 
 
 def parse_alive(key: object, arena: str | None = None) -> tuple[str, str]:

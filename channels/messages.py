@@ -183,6 +183,56 @@ def capture_times(batch: MocapBatch) -> list[float]:
     return batch.ts if batch.ts else [batch.t] * len(batch.ids)
 
 
+CommandRow = tuple[Seq, Thrust, Rate, Rate, Rate, bool]
+"""(seq, c, p, q, r, mocap_ok): the fields of one :class:`Command`."""
+
+UpdateRow = tuple[Seq, Position, Position, Position, Speed, Speed, Speed, Angle, Angle, Angle, bool]
+"""(seq, x, y, z, vx, vy, vz, phi, theta, psi, stationary): the fields of one
+:class:`StateUpdate`."""
+
+
+class CommandBatch(msgspec.Struct, frozen=True, tag="cmd-batch"):
+    """One ground-station pass's commands to the vehicles of one vehicle process, in one message
+    (one put instead of one per vehicle; the per-vehicle ``cmd`` keys stay, for other clients).
+    ``rows[i]`` is the command to ``ids[i]``; ``sent_ns`` and ``lease`` mean what they mean in
+    :class:`Command`, for every row."""
+
+    seq: Seq  # per publisher and key
+    ids: list[Id]
+    rows: list[CommandRow]
+    sent_ns: int = 0
+    lease: LeaseToken = 0
+    schema: Schema = SCHEMA
+
+
+class UpdateBatch(msgspec.Struct, frozen=True, tag="update-batch"):
+    """State updates to the vehicles of one vehicle process, in one message; ``rows[i]`` is the
+    update to ``ids[i]`` (:class:`StateUpdate`'s fields), every row under ``lease``."""
+
+    seq: Seq  # per publisher and key
+    ids: list[Id]
+    rows: list[UpdateRow]
+    lease: LeaseToken = 0
+    schema: Schema = SCHEMA
+
+
+def command_of(batch: CommandBatch, j: int) -> Command:
+    """Row j of a command batch as the :class:`Command` it stands for."""
+    seq, c, p, q, r, ok = batch.rows[j]
+    return Command(
+        seq=seq, c=c, p=p, q=q, r=r, mocap_ok=ok, sent_ns=batch.sent_ns, lease=batch.lease
+    )
+
+
+def update_of(batch: UpdateBatch, j: int) -> StateUpdate:
+    """Row j of an update batch as the :class:`StateUpdate` it stands for."""
+    seq, x, y, z, vx, vy, vz, phi, theta, psi, still = batch.rows[j]
+    return StateUpdate(
+        seq=seq, x=x, y=y, z=z, vx=vx, vy=vy, vz=vz, phi=phi, theta=theta, psi=psi,
+        stationary=still, lease=batch.lease,
+    )  # fmt: skip
+
+
 class Transition(msgspec.Struct, frozen=True):
     """One supervisor transition of Fig. 4: when, from which phase, to which, and why."""
 
@@ -232,6 +282,16 @@ class Telemetry(msgspec.Struct, frozen=True, tag="telemetry"):
     firmware: str = "paper"  # the firmware profile it flies: paper, aided (vehicle.config)
 
 
+class TelemetryBatch(msgspec.Struct, frozen=True, tag="telemetry-batch"):
+    """The telemetry of every vehicle a process hosts, 30 Hz, in one message (one put instead of
+    K). The per-vehicle ``telemetry`` keys carry the same messages while someone subscribes to
+    them."""
+
+    seq: Seq  # per publishing process
+    rows: list[Telemetry]
+    schema: Schema = SCHEMA
+
+
 class ReplayState(msgspec.Struct, frozen=True, tag="replay-state"):
     """`arena replay` -> dashboards, 5 Hz: where the replay stands (recording seconds)."""
 
@@ -252,13 +312,18 @@ class ReplayControl(msgspec.Struct, frozen=True, tag="replay-control"):
     schema: Schema = SCHEMA
 
 
-Message = Command | Lease | StateUpdate | MocapPose | Truth | Telemetry | TruthBatch | MocapBatch
+Message = (
+    Command | Lease | StateUpdate | MocapPose | Truth | Telemetry | TruthBatch | MocapBatch
+    | CommandBatch | UpdateBatch | TelemetryBatch
+)  # fmt: skip
 
 
 def finite(msg: msgspec.Struct) -> bool:
     """True when every float field is finite: msgspec's range checks pass NaN through."""
-    if isinstance(msg, (TruthBatch, MocapBatch)):
+    if isinstance(msg, (TruthBatch, MocapBatch, CommandBatch, UpdateBatch)):
         return _batch_ok(msg)
+    if isinstance(msg, TelemetryBatch):
+        return all(map(finite, msg.rows))
     for name in msg.__struct_fields__:
         v = getattr(msg, name)
         if isinstance(v, float) and not math.isfinite(v) and name not in _MAY_BE_INF:
@@ -277,8 +342,9 @@ def _batch_ok(msg) -> bool:
         ts = msg.ts
         if len(msg.seqs) != n or len(ts) not in (0, n):
             return False
+    t = getattr(msg, "t", 0.0)
     try:
-        return math.isfinite(msg.t + sum(ts)) and math.isfinite(sum(map(sum, msg.rows)))
+        return math.isfinite(t + sum(ts)) and math.isfinite(sum(map(sum, msg.rows)))
     except OverflowError:
         return False
 

@@ -83,8 +83,10 @@ class Dashboard:
         self.scene = ArenaScene(self.server, on_select=self.select)
         self.panels = Panels(self.server, self)
         s, a = self.session, self.arena
+        # the vehicle processes' batched telemetry: a per-vehicle subscription would make every
+        # process publish K puts more per 30 Hz tick
         self._tel = s.declare_subscriber(
-            keys.vehicle(a, "*", "telemetry"), zenoh.handlers.RingChannel(8192)
+            keys.batch(a, "*", "telemetry"), zenoh.handlers.RingChannel(1024)
         )
         # the vehicle processes' batched truth (one message per process per 200 Hz tick): a
         # per-vehicle truth subscription would make every process publish K puts more per tick
@@ -209,11 +211,12 @@ class Dashboard:
         while (s := self._tel.try_recv()) is not None:
             n += 1
             try:
-                tel = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+                rows = msg.decode(s.payload.to_bytes(), msg.TelemetryBatch).rows
             except msg.RejectedMessage:
                 fleet.rejected += 1
                 continue
-            fleet.on_telemetry(tel, now)
+            for tel in rows:
+                fleet.on_telemetry(tel, now)
         # truth comes at 200 Hz per vehicle process, several per frame: only the newest batch of
         # each process is decoded (trails and plots sample at <= 20 Hz, the scene at frame rate)
         newest: dict[str, object] = {}

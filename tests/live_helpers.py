@@ -127,6 +127,7 @@ class LiveArena:
         self.session = None
         self.sessions: dict[str, zenoh.Session] = {}  # by user, for put()
         self._tel = self._truth = None
+        self._batched = False
         self.tel: dict[str, msg.Telemetry] = {}
         self.tel_history: dict[str, list[msg.Telemetry]] = {}
         self.truth: dict[str, list[msg.Truth]] = {}
@@ -162,6 +163,7 @@ class LiveArena:
         per_process: int = 1,
         offboard_args: tuple = (),
         truth: bool = True,
+        batched: bool = False,
     ) -> list[str]:
         if self.store is not None and per_process > 1:  # their hosts' users, before the router
             hosts = [
@@ -180,7 +182,7 @@ class LiveArena:
             self.start(vid, "vehicle", "--id", vid, "--count", str(k))
             ids += [f"v{j + 1:02d}" for j in range(i, i + k)]
             i += k
-        self.observe(truth)
+        self.observe(truth, batched)
         return ids
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
@@ -235,13 +237,17 @@ class LiveArena:
                 pass
 
     # ------------------------------------------------------------------ observing
-    def observe(self, truth: bool = True) -> None:
+    def observe(self, truth: bool = True, batched: bool = False) -> None:
         """Subscribe to every vehicle's telemetry (and truth, unless truth=False: a benchmark
-        should not spend the CPU it measures on decoding 200 Hz poses)."""
+        should not spend the CPU it measures on decoding 200 Hz poses): on the per-vehicle keys,
+        or with ``batched`` on the vehicle processes' batches, as the ground station and the
+        dashboard do (a benchmark: the per-vehicle keys cost every process K puts more)."""
         self.session = self.session_as("operator")
-        self._tel = self.session.declare_subscriber(
-            keys.telemetry(self.arena, "*"), zenoh.handlers.FifoChannel(100_000)
+        self._batched = batched
+        key = (
+            keys.batch(self.arena, "*", "telemetry") if batched else keys.telemetry(self.arena, "*")
         )
+        self._tel = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(100_000))
         if truth:
             self._truth = self.session.declare_subscriber(
                 keys.truth(self.arena, "*"), zenoh.handlers.FifoChannel(200_000)
@@ -250,11 +256,15 @@ class LiveArena:
     def pump(self) -> None:
         while (s := self._tel.try_recv()) is not None:
             try:
-                t = msg.decode(s.payload.to_bytes(), msg.Telemetry)
+                if self._batched:
+                    rows = msg.decode(s.payload.to_bytes(), msg.TelemetryBatch).rows
+                else:
+                    rows = [msg.decode(s.payload.to_bytes(), msg.Telemetry)]
             except msg.RejectedMessage:
                 continue  # a test's own garbage
-            self.tel[t.id] = t
-            self.tel_history.setdefault(t.id, []).append(t)
+            for t in rows:
+                self.tel[t.id] = t
+                self.tel_history.setdefault(t.id, []).append(t)
         while self._truth is not None and (s := self._truth.try_recv()) is not None:
             vid, _ = keys.parse(s.key_expr)
             try:
@@ -352,6 +362,8 @@ class LiveArena:
             role, ids = "ground", None
         elif parts[2] == "mocap" or parts[3:] == [keys.MOCAP_SOURCE, "mocap"]:
             role, ids = "mocap", None
+        elif parts[2] == "batch" and parts[4] in ("cmd", "update"):
+            role, ids = "ground", None
         elif parts[2] == "batch":
             role, ids = "vehicle", [parts[3]]
         else:

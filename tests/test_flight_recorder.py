@@ -240,7 +240,8 @@ def test_record_kill_replay(tmp_path):
     with open(full, "rb") as f:
         summary = make_reader(f).get_summary()
     topics = {c.topic for c in summary.channels.values()}
-    assert {"arena/fma/vehicle/v01/cmd", "arena/fma/vehicle/v02/pose"} <= topics
+    assert {"arena/fma/batch/v01/cmd", "arena/fma/vehicle/v02/pose"} <= topics
+    assert "arena/fma/vehicle/v02/telemetry" in topics  # the batches' rows, per vehicle
     assert summary.statistics.message_count > 1000
 
 

@@ -226,6 +226,7 @@ def test_bad_payloads_rejected_counted_nothing_crashes(arena):
     # garbage on the mocap and telemetry keys: the services refuse it and fly on
     arena.put(keys.mocap(arena.arena, "v02"), b"not a pose")
     arena.put(keys.telemetry(arena.arena, "v02"), b"not telemetry")
+    arena.put(keys.batch(arena.arena, "v02", "telemetry"), b"not a telemetry batch")
     arena.put(keys.truth(arena.arena, "v02"), b"\x93\x01\x02")
     arena.run_on(ids, 1.0, "1 s of flight after the garbage")
     t = arena.tel["v01"]
