@@ -21,9 +21,10 @@ runs it), ``browser`` (the same plus a headless Chromium on the page), and ``non
 drift of the shared machine's load shows). Per phase: late steps of the 800 Hz vehicle loops (max
 and median over vehicles, and over all steps), command latency p50 / p99, vehicles in offboard
 flight, the dashboard's scene rate and CPU, Chromium's CPU, the whole machine's busy share and load.
+Phase ``record`` is ``browser`` with `arena record` running too (its CPU in ``rec cpu``).
 
     .venv/bin/python bench/bench_dashboard.py --live [--vehicles 50] [--seconds 15]
-                                              [--phases none,dashboard,browser,none]
+                                              [--phases none,dashboard,browser,record,none]
 """
 
 from __future__ import annotations
@@ -140,7 +141,13 @@ def serve_dashboard(zport: int, wport: int, rate: float) -> None:
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    session = zs.open_session("client", connect=[f"tcp/127.0.0.1:{zport}"])
+    from channels import credentials
+
+    # a secured arena (the live mode's): its operator's credential, from the arena's state dir
+    cred = None
+    if os.environ.get(credentials.STATE_ENV):
+        cred = credentials.load().for_role("operator", "fma")
+    session = zs.open_session("client", connect=[f"tcp/127.0.0.1:{zport}"], credential=cred)
     dash = Dashboard(session, port=wport, rate=rate).start()
     print(json.dumps({"url": dash.url()}), flush=True)
     try:
@@ -167,7 +174,7 @@ def serve_dashboard(zport: int, wport: int, rate: float) -> None:
 class DashboardChild:
     """The parent's handle on :func:`serve_dashboard`: start, latest counters, stop."""
 
-    def __init__(self, zport: int, rate: float):
+    def __init__(self, zport: int, rate: float, env: dict | None = None):
         import json
         import threading
 
@@ -175,7 +182,7 @@ class DashboardChild:
         self.proc = subprocess.Popen(
             [sys.executable, __file__, "--serve-dashboard", str(zport), str(self.wport),
              str(rate)],
-            stdout=subprocess.PIPE, text=True, start_new_session=True,
+            stdout=subprocess.PIPE, text=True, start_new_session=True, env=env,
         )  # fmt: skip
         self.url = ""
         for line in self.proc.stdout:  # viser prints its own banner first
@@ -267,8 +274,8 @@ def fleet_health(start: dict, end: dict, history: dict, ids: list[str]) -> dict:
 
 LIVE_HEADER = (
     f"{'phase':>10} {'late max':>9} {'late med':>9} {'late all':>9} {'flying':>7} {'cmd p50':>8}"
-    f" {'cmd p99':>8} {'scene':>7} {'dash cpu':>9} {'chrome':>7} {'busy':>6} {'arena':>6}"
-    f" {'load1':>6}"
+    f" {'cmd p99':>8} {'scene':>7} {'dash cpu':>9} {'chrome':>7} {'rec cpu':>8} {'busy':>6}"
+    f" {'arena':>6} {'load1':>6}"
 )
 
 
@@ -281,12 +288,12 @@ def live(a: argparse.Namespace) -> None:
     from tests.live_helpers import LiveArena
 
     phases = [p for p in a.phases.split(",") if p]
-    bad = set(phases) - {"none", "dashboard", "browser"}
+    bad = set(phases) - {"none", "dashboard", "browser", "record"}
     if bad:
         raise SystemExit(f"unknown phase(s): {', '.join(sorted(bad))}")
     k = auto_per_process(a.vehicles)
     arena = LiveArena(Path(tempfile.mkdtemp(prefix="bench-dashboard-")))
-    dash = pw = browser = None
+    dash = pw = browser = recorder = None
     hz = os.sysconf("SC_CLK_TCK")
     print(
         f"{os.cpu_count()} cores; {a.vehicles} vehicles, {-(-a.vehicles // k)} processes of <= {k}"
@@ -303,11 +310,18 @@ def live(a: argparse.Namespace) -> None:
         print(LIVE_HEADER, flush=True)
         fleet_pids = [p.pid for p in arena.procs.values()]
         for phase in phases:
-            want_dash = phase in ("dashboard", "browser")
+            want_dash = phase in ("dashboard", "browser", "record")
+            want_browser = phase in ("browser", "record")
             if want_dash and dash is None:
-                dash = DashboardChild(arena.port, a.rate)
+                dash = DashboardChild(arena.port, a.rate, arena.env)
                 dash.wait_vehicles(a.vehicles, 30.0)
-            if phase == "browser" and browser is None:
+            if phase == "record" and recorder is None:
+                recorder = arena.start("recorder", "record", "--out", str(arena.tmp / "r.mcap"))
+            if phase != "record" and recorder is not None:
+                recorder.terminate()
+                recorder.wait(30)
+                recorder = None
+            if want_browser and browser is None:
                 from playwright.sync_api import sync_playwright
 
                 pw = sync_playwright().start()
@@ -315,7 +329,7 @@ def live(a: argparse.Namespace) -> None:
                 page = browser.new_page(viewport={"width": 1280, "height": 800})
                 page.goto(dash.url)
                 page.wait_for_selector("tr.arena-vehicle", timeout=60_000)
-            if phase != "browser" and browser is not None:
+            if not want_browser and browser is not None:
                 browser.close()
                 pw.stop()
                 browser = pw = None
@@ -326,18 +340,23 @@ def live(a: argparse.Namespace) -> None:
             arena.pump()
             start = dict(arena.tel)
             arena.tel_history.clear()
+            rec = [recorder.pid] if recorder is not None else []
             chrome = descendants(os.getpid()) if browser is not None else []
             chrome = [
-                p for p in chrome if p not in fleet_pids and (dash is None or p != dash.proc.pid)
+                p
+                for p in chrome
+                if p not in fleet_pids and p not in rec and (dash is None or p != dash.proc.pid)
             ]
             d0 = dict(dash.last) if dash is not None else {}
             b0, a0 = _cpu_times()
             f0, c0, w0 = _proc_jiffies(fleet_pids), _proc_jiffies(chrome), time.monotonic()
+            r0 = _proc_jiffies(rec)
             while time.monotonic() - w0 < a.seconds:
                 time.sleep(0.5)
                 arena.pump()
             b1, a1 = _cpu_times()
             f1, c1, w1 = _proc_jiffies(fleet_pids), _proc_jiffies(chrome), time.monotonic()
+            r1 = _proc_jiffies(rec)
             d1 = dict(dash.last) if dash is not None else {}
             r = fleet_health(start, dict(arena.tel), arena.tel_history, ids)
             wall = w1 - w0
@@ -348,10 +367,11 @@ def live(a: argparse.Namespace) -> None:
             else:
                 scene, dcpu = f"{'-':>7}", f"{'-':>9}"
             ccpu = f"{100 * (c1 - c0) / hz / wall:6.0f}%" if browser is not None else f"{'-':>7}"
+            rcpu = f"{100 * (r1 - r0) / hz / wall:7.0f}%" if rec else f"{'-':>8}"
             print(
                 f"{phase:>10} {r['late_max']:>8.2f}% {r['late_med']:>8.2f}% {r['late_all']:>8.2f}%"
                 f" {r['flying']:>3}/{len(ids):<3} {r['p50']:>6.2f}ms {r['p99']:>6.2f}ms"
-                f" {scene} {dcpu} {ccpu} {100 * (b1 - b0) / max(a1 - a0, 1):>5.0f}%"
+                f" {scene} {dcpu} {ccpu} {rcpu} {100 * (b1 - b0) / max(a1 - a0, 1):>5.0f}%"
                 f" {100 * (f1 - f0) / max(a1 - a0, 1):>5.0f}% {os.getloadavg()[0]:>6.2f}",
                 flush=True,
             )

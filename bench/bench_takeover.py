@@ -4,14 +4,17 @@ Flies N vehicles, then cuts one vehicle's command link through the fault API R t
 after each takeover). Onboard latency = time of the emergency transition minus the time the last
 command was accepted, both on the vehicle's clock (Telemetry.t - cmd_age). Wall latency = fault
 published -> emergency seen in telemetry (adds the fault's propagation and the 30 Hz telemetry).
-Also kills the mocap service (SIGKILL) once and times kill -> every vehicle in emergency.
+Also kills the mocap service (SIGKILL) once and times kill -> every vehicle in emergency. The
+vehicles are packed into processes as `arena up` packs them.
 
     .venv/bin/python bench/bench_takeover.py --vehicles 3 --repeats 10
+    .venv/bin/python bench/bench_takeover.py --vehicles 200 --repeats 100
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import tempfile
@@ -22,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
+from arena.launcher import auto_per_process  # noqa: E402
 from channels import fault_board  # noqa: E402
 from tests.live_helpers import LiveArena  # noqa: E402
 
@@ -41,8 +45,10 @@ def main(argv=None) -> int:
     arena = LiveArena(Path(tempfile.mkdtemp(prefix="bench-takeover-")))
     onboard, wall = [], []
     try:
-        ids = arena.start_fleet(a.vehicles, "hover")
-        arena.wait(lambda: arena.all_flying(ids), 90.0, "fleet flying")
+        k = auto_per_process(a.vehicles)
+        ids = arena.start_fleet(a.vehicles, "hover", per_process=k, truth=False, batched=True)
+        arena.wait(lambda: arena.all_flying(ids), 120.0, "fleet flying")
+        print(f"{a.vehicles} vehicles, {-(-a.vehicles // k)} processes of <= {k}", flush=True)
         time.sleep(1.0)
         for r in range(a.repeats):
             vid = ids[r % len(ids)]
@@ -77,6 +83,7 @@ def main(argv=None) -> int:
         print(f"fault published -> emergency seen in telemetry: {dist(wl)}")
         worst = np.sort(ob)[-5:]
         print("worst 5 onboard:", ", ".join(f"{x:.1f}" for x in worst), "ms")
+        print(f"load average {os.getloadavg()[0]:.2f}", flush=True)
         arena.pump()
         t_min = {v: arena.tel[v].t for v in ids}
         t_kill = time.monotonic()

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import hashlib
 import math
-from typing import Annotated, Literal
+import operator
+from collections.abc import Callable
+from typing import Annotated, Literal, get_args, get_origin
 
 import msgspec
 
@@ -324,11 +326,28 @@ def finite(msg: msgspec.Struct) -> bool:
         return _batch_ok(msg)
     if isinstance(msg, TelemetryBatch):
         return all(map(finite, msg.rows))
-    for name in msg.__struct_fields__:
-        v = getattr(msg, name)
-        if isinstance(v, float) and not math.isfinite(v) and name not in _MAY_BE_INF:
-            return False
-    return True
+    floats = _floats.get(type(msg))
+    if floats is None:
+        floats = _floats[type(msg)] = _float_getter(type(msg))
+    try:  # one sum in C: a NaN or inf anywhere makes it non-finite
+        return math.isfinite(sum(floats(msg)))
+    except OverflowError:
+        return False
+
+
+def _float_getter(kind: type) -> Callable[[msgspec.Struct], tuple]:
+    """The float fields of a Struct that must be finite (all but _MAY_BE_INF), as one getter."""
+    names = [
+        f.name
+        for f in msgspec.structs.fields(kind)
+        if (f.type is float or get_origin(f.type) is Annotated and get_args(f.type)[0] is float)
+        and f.name not in _MAY_BE_INF
+    ]
+    get = operator.attrgetter(*names) if names else (lambda _: ())
+    return (lambda m: (get(m),)) if len(names) == 1 else get
+
+
+_floats: dict[type, Callable[[msgspec.Struct], tuple]] = {}
 
 
 def _batch_ok(msg) -> bool:

@@ -244,10 +244,15 @@ class LiveArena:
         dashboard do (a benchmark: the per-vehicle keys cost every process K puts more)."""
         self.session = self.session_as("operator")
         self._batched = batched
-        key = (
-            keys.batch(self.arena, "*", "telemetry") if batched else keys.telemetry(self.arena, "*")
-        )
-        self._tel = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(100_000))
+        if batched:  # a benchmark's: the newest batches only, so that a starved observer (a
+            # saturated machine) never falls minutes behind; steps and late steps are counters
+            self._tel = self.session.declare_subscriber(
+                keys.batch(self.arena, "*", "telemetry"), zenoh.handlers.RingChannel(2048)
+            )
+        else:
+            self._tel = self.session.declare_subscriber(
+                keys.telemetry(self.arena, "*"), zenoh.handlers.FifoChannel(100_000)
+            )
         if truth:
             self._truth = self.session.declare_subscriber(
                 keys.truth(self.arena, "*"), zenoh.handlers.FifoChannel(200_000)
