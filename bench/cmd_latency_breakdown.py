@@ -2,10 +2,11 @@
 and whether the latency tail belongs to the commands late in a burst.
 
 For each N:K run (bench/bench_fleet.py's fleet: router, mocap, ground station, N vehicles K per
-process, circles) it first listens to every vehicle's command key itself for ``--probe`` seconds
-and groups the commands by their ``sent_ns`` (the ground station stamps each one with
-time.time_ns() just before encoding and putting it; commands less than 1 ms apart left in the same
-2 ms pacer tick: one burst). That gives the commands per tick, how long a burst takes to put (first
+process, circles) it first listens to the ground station's command batches itself (as the
+recorder role may) for ``--probe`` seconds, each row one command, and groups the commands by their
+``sent_ns`` (the ground station stamps each batch with time.time_ns() just before encoding and
+putting it; commands less than 1 ms apart left in the same 2 ms pacer tick: one burst). That
+gives the commands per tick, how long a burst takes to put (first
 to last ``sent_ns``), and each vehicle's position in its burst (its most frequent one; "positions
 stable" says how often a vehicle held it). The listener runs on Zenoh threads at the fleet's Zenoh
 priority in an otherwise idle process, so its own publish -> receive, p50 / p99, is the transport's
@@ -62,20 +63,21 @@ def probe(arena: LiveArena, seconds: float) -> dict:
 
     def on(sample) -> None:
         try:
-            c = msg.decode(sample.payload.to_bytes(), msg.Command)
+            b = msg.decode(sample.payload.to_bytes(), msg.CommandBatch)
         except msg.RejectedMessage:
             return
-        vid, _ = keys.parse(sample.key_expr)
-        got.append((vid, c.sent_ns, time.time_ns()))
+        now = time.time_ns()
+        got.extend((vid, b.sent_ns, now) for vid in b.ids)
 
     def on_upd(sample) -> None:
         upd_rx.append(time.time_ns())
 
-    sub = arena.session.declare_subscriber(
-        keys.cmd(arena.arena, "*"), zenoh.handlers.Callback(on, indirect=False)
+    listener = arena.session_as("recorder")  # may read commands and updates, never leases
+    sub = listener.declare_subscriber(
+        keys.batch(arena.arena, "*", "cmd"), zenoh.handlers.Callback(on, indirect=False)
     )
-    usub = arena.session.declare_subscriber(
-        keys.update(arena.arena, "*"), zenoh.handlers.Callback(on_upd, indirect=False)
+    usub = listener.declare_subscriber(
+        keys.batch(arena.arena, "*", "update"), zenoh.handlers.Callback(on_upd, indirect=False)
     )
     time.sleep(seconds)
     sub.undeclare()
