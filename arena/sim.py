@@ -332,6 +332,9 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
     cmd = np.empty(5)
     mocap_period = max(1, int(round(1.0 / (mp.rate_hz * dt))))
     k = sm.k
+    # the earliest arrival step in the queues: a queue is read only in a step something is due
+    next_frame = _due(sm.q_frame)
+    next_msg = min(_due(sm.q_cmd), _due(sm.q_upd))
     while k < n_steps and gs.stage != stages.DONE:
         t = k * dt
         _faults(ps, fw, ms, lc, ld, sm, t)
@@ -348,21 +351,25 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
                 row[1] = t
                 for j in range(7):
                     row[2 + j] = frame[j]
+                next_frame = min(next_frame, row[0])
         # the ground station: frames in, updates and commands out
-        for j in range(QUEUE):
-            row = sm.q_frame[j]
-            if row[0] >= 0 and row[0] <= k:
-                for c in range(7):
-                    frame[c] = row[2 + c]
-                row[0] = -1.0
-                if offboard.frame_received(ob, op, frame, row[1], t, upd):
-                    d = transit(ld)
-                    if d >= 0.0:
-                        u = _slot(sm.q_upd)
-                        u[0] = k + round(d / dt)
-                        u[1] = ob.upd_seq
-                        for c in range(10):
-                            u[2 + c] = upd[c]
+        if next_frame <= k:
+            for j in range(QUEUE):
+                row = sm.q_frame[j]
+                if row[0] >= 0 and row[0] <= k:
+                    for c in range(7):
+                        frame[c] = row[2 + c]
+                    row[0] = -1.0
+                    if offboard.frame_received(ob, op, frame, row[1], t, upd):
+                        d = transit(ld)
+                        if d >= 0.0:
+                            u = _slot(sm.q_upd)
+                            u[0] = k + round(d / dt)
+                            u[1] = ob.upd_seq
+                            for c in range(10):
+                                u[2 + c] = upd[c]
+                            next_msg = min(next_msg, u[0])
+            next_frame = _due(sm.q_frame)
         if stages.command(gs, ob, op, mi, t, cmd):
             d = transit(lc)
             if d >= 0.0:
@@ -371,19 +378,24 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
                 u[1] = ob.cmd_seq
                 for c in range(5):
                     u[2 + c] = cmd[c]
+                next_msg = min(next_msg, u[0])
         # the vehicle: messages in, one firmware step, one plant step
-        for j in range(QUEUE):
-            u = sm.q_cmd[j]
-            if u[0] >= 0 and u[0] <= k:
-                firmware.receive_command(fw, fp, int(u[1]), u[2], u[3], u[4], u[5], u[6] > 0.5, t)
-                u[0] = -1.0
-            u = sm.q_upd[j]
-            if u[0] >= 0 and u[0] <= k:
-                firmware.receive_update(
-                    fw, fp, int(u[1]), u[2], u[3], u[4], u[5], u[6], u[7], u[8], u[9], u[10],
-                    u[11] > 0.5, t,
-                )  # fmt: skip
-                u[0] = -1.0
+        if next_msg <= k:
+            for j in range(QUEUE):
+                u = sm.q_cmd[j]
+                if u[0] >= 0 and u[0] <= k:
+                    firmware.receive_command(
+                        fw, fp, int(u[1]), u[2], u[3], u[4], u[5], u[6] > 0.5, t
+                    )  # fmt: skip
+                    u[0] = -1.0
+                u = sm.q_upd[j]
+                if u[0] >= 0 and u[0] <= k:
+                    firmware.receive_update(
+                        fw, fp, int(u[1]), u[2], u[3], u[4], u[5], u[6], u[7], u[8], u[9],
+                        u[10], u[11] > 0.5, t,
+                    )  # fmt: skip
+                    u[0] = -1.0
+            next_msg = min(_due(sm.q_cmd), _due(sm.q_upd))
         before = fw.phase
         firmware.step(fw, fp, ps.gyro, ps.accel, t)
         plant.step(ps, pp, fw.f_cmd, t, dt)
@@ -396,6 +408,16 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
             _record(rec[k // rec_every], ps, fw, t)
         k += 1
     sm.k = k
+
+
+@jit
+def _due(q) -> float:
+    """The earliest arrival step of the messages in flight in a queue (inf: none)."""
+    due = math.inf
+    for j in range(q.shape[0]):
+        if q[j, 0] >= 0 and q[j, 0] < due:
+            due = q[j, 0]
+    return due
 
 
 @jit
