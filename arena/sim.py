@@ -21,7 +21,7 @@ from arena import offboard, stages
 from arena.stages import AT_TIME, X_CROSSES, fault_due
 from channels.faults import SIM_KINDS
 from channels.link import LINK, transit
-from mocap.model import MOCAP_PARAMS, MOCAP_STATE, measure
+from mocap.model import MOCAP_PARAMS, MOCAP_STATE, marker, measure
 from vehicle import firmware, plant
 from vehicle.jit import jit
 from vehicle.phases import CRASH_LANDING, EMERGENCY_HOVER, OFFBOARD, SOFT_LANDING
@@ -331,6 +331,8 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
     upd = np.empty(10)
     cmd = np.empty(5)
     mocap_period = max(1, int(round(1.0 / (mp.rate_hz * dt))))
+    mq = marker(mp)
+    sigmas = plant.noise_sigmas(pp, dt)
     k = sm.k
     # the earliest arrival step in the queues: a queue is read only in a step something is due
     next_frame = _due(sm.q_frame)
@@ -343,15 +345,10 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
             gs.phase = fw.phase
         stages.supervise(gs, gp, ob, op, mi, t)
         # motion capture frame grab, then its trip to the ground station
-        if k % mocap_period == 0 and measure(ms, mp, ps.pos, ps.quat, frame):
+        if k % mocap_period == 0 and measure(ms, mp, ps.pos, ps.quat, frame, mq):
             d = transit(lm)
             if d >= 0.0:
-                row = _slot(sm.q_frame)
-                row[0] = k + round(d / dt)
-                row[1] = t
-                for j in range(7):
-                    row[2 + j] = frame[j]
-                next_frame = min(next_frame, row[0])
+                next_frame = min(next_frame, _post(sm.q_frame, k + round(d / dt), t, frame, 7))
         # the ground station: frames in, updates and commands out
         if next_frame <= k:
             for j in range(QUEUE):
@@ -363,22 +360,13 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
                     if offboard.frame_received(ob, op, frame, row[1], t, upd):
                         d = transit(ld)
                         if d >= 0.0:
-                            u = _slot(sm.q_upd)
-                            u[0] = k + round(d / dt)
-                            u[1] = ob.upd_seq
-                            for c in range(10):
-                                u[2 + c] = upd[c]
-                            next_msg = min(next_msg, u[0])
+                            due = _post(sm.q_upd, k + round(d / dt), ob.upd_seq, upd, 10)
+                            next_msg = min(next_msg, due)
             next_frame = _due(sm.q_frame)
         if stages.command(gs, ob, op, mi, t, cmd):
             d = transit(lc)
             if d >= 0.0:
-                u = _slot(sm.q_cmd)
-                u[0] = k + round(d / dt)
-                u[1] = ob.cmd_seq
-                for c in range(5):
-                    u[2 + c] = cmd[c]
-                next_msg = min(next_msg, u[0])
+                next_msg = min(next_msg, _post(sm.q_cmd, k + round(d / dt), ob.cmd_seq, cmd, 5))
         # the vehicle: messages in, one firmware step, one plant step
         if next_msg <= k:
             for j in range(QUEUE):
@@ -398,7 +386,7 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
             next_msg = min(_due(sm.q_cmd), _due(sm.q_upd))
         before = fw.phase
         firmware.step(fw, fp, ps.gyro, ps.accel, t)
-        plant.step(ps, pp, fw.f_cmd, t, dt)
+        plant.step(ps, pp, fw.f_cmd, t, dt, sigmas)
         onset = not math.isnan(sm.t_onset)
         if onset:
             _observe(ps, fw, sm, before, dt)
@@ -418,6 +406,17 @@ def _due(q) -> float:
         if q[j, 0] >= 0 and q[j, 0] < due:
             due = q[j, 0]
     return due
+
+
+@jit
+def _post(q, arrival: float, tag: float, msg, n: int) -> float:
+    """Put a message (tag, msg[:n]) in flight until step ``arrival``; returns ``arrival``."""
+    row = _slot(q)
+    row[0] = arrival
+    row[1] = tag
+    for c in range(n):
+        row[2 + c] = msg[c]
+    return arrival
 
 
 @jit

@@ -37,15 +37,23 @@ MOCAP_STATE = RecordSpec(
 
 
 @jit
-def measure(ms, mp, pos, quat, out) -> bool:
-    """One frame: write (x, y, z, qw, qx, qy, qz) into out; False if the vehicle is not seen."""
+def marker(mp) -> tuple[float, float, float, float]:
+    """The rotation from the body frame to the marker frame: the static misalignment, as a
+    quaternion (a caller measuring often may compute it once)."""
+    return euler_to_quat(0.0, mp.misalign_theta, mp.misalign_phi)
+
+
+@jit
+def measure(ms, mp, pos, quat, out, mq=None) -> bool:
+    """One frame: write (x, y, z, qw, qx, qy, qz) into out; False if the vehicle is not seen.
+    ``mq`` is :func:`marker` of mp (None: computed here)."""
     if ms.outage or not ms.visible:
         return False
     out[0] = pos[0] + mp.pos_noise * normal(ms)
     out[1] = pos[1] + mp.pos_noise * normal(ms)
     out[2] = pos[2] + mp.pos_noise * normal(ms)
     # marker frame = body frame rotated by the misalignment, then a small noise rotation
-    mw, mx, my, mz = euler_to_quat(0.0, mp.misalign_theta, mp.misalign_phi)
+    mw, mx, my, mz = marker(mp) if mq is None else mq
     aw, ax, ay, az = quat_mul(quat[0], quat[1], quat[2], quat[3], mw, mx, my, mz)
     nx = 0.5 * mp.att_noise * normal(ms)
     ny = 0.5 * mp.att_noise * normal(ms)

@@ -101,20 +101,29 @@ def hover_state(m: int, z: float = 1.0) -> np.ndarray:
 
 
 @jit
-def step(s, p, f_cmd, t: float, dt: float) -> None:
+def noise_sigmas(p, dt: float) -> tuple[float, float]:
+    """The standard deviations (gyro, accelerometer) of one sample every dt of the sensors' white
+    noise densities."""
+    return p.gyro_noise / math.sqrt(dt), p.accel_noise / math.sqrt(dt)
+
+
+@jit
+def step(s, p, f_cmd, t: float, dt: float, sigmas=None) -> None:
     """Advance one plant by dt under motor commands f_cmd (4,), eqs (1)-(6), then sample the gyro.
 
     Semi-implicit Euler for translation and the exact exponential map for attitude: at 800 Hz the
-    integration error is far below the model errors studied here.
+    integration error is far below the model errors studied here. ``sigmas`` is
+    :func:`noise_sigmas` of (p, dt) (None: computed here).
     """
+    sg, sa = noise_sigmas(p, dt) if sigmas is None else sigmas
     v0 = (s.vel[0], s.vel[1], s.vel[2])  # the accelerometer measures the step's change
     qw, qx, qy, qz = s.quat[0], s.quat[1], s.quat[2], s.quat[3]
     # R^IB from the quaternion: body z axis b3 = R e3, and body x, y axes for drag
     R = _rotation(qw, qx, qy, qz)
     if s.caught:
         _fall_from_net(s, p, t, dt)
-        _sample_gyro(s, p, dt)
-        _sample_accel(s, p, R, v0, dt)
+        _sample_gyro(s, p, sg)
+        _sample_accel(s, p, R, v0, dt, sa)
         return
     r00, r10, r20, r01, r11, r21, r02, r12, r22 = R
     ax_ = s.vel[0] - p.wind[0]
@@ -166,8 +175,8 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
         # resting on the floor: it leaves only when thrust beats gravity
         if acc_z <= 0.0:
             _rest(s)
-            _sample_gyro(s, p, dt)
-            _sample_accel(s, p, R, v0, dt)
+            _sample_gyro(s, p, sg)
+            _sample_accel(s, p, R, v0, dt, sa)
             return
         s.on_floor = False
         s.impacted = False  # lift-off: the next touchdown is a new impact
@@ -210,8 +219,8 @@ def step(s, p, f_cmd, t: float, dt: float) -> None:
         s.left_arena = True
     if s.pos[2] <= 0.0:
         _floor(s, t, dt)
-    _sample_gyro(s, p, dt)
-    _sample_accel(s, p, R, v0, dt)
+    _sample_gyro(s, p, sg)
+    _sample_accel(s, p, R, v0, dt, sa)
 
 
 @jit
@@ -304,7 +313,7 @@ def _rotation(qw: float, qx: float, qy: float, qz: float):
 
 
 @jit
-def _sample_accel(s, p, R, v0, dt: float) -> None:
+def _sample_accel(s, p, R, v0, dt: float, sigma: float) -> None:
     """Accelerometer output = specific force in the body frame, R^T (x'' - g^I), over this step
     (the change of velocity, so a floor impact shows as the spike it is), plus a constant bias
     and white noise of density accel_noise (its own stream, so the gyro's draws do not move).
@@ -320,7 +329,6 @@ def _sample_accel(s, p, R, v0, dt: float) -> None:
     s.accel[1] = r01 * sx + r11 * sy + r21 * sz + p.accel_bias[1]
     s.accel[2] = r02 * sx + r12 * sy + r22 * sz + p.accel_bias[2]
     if p.accel_noise > 0.0:  # three normals a step: a pair and a half, the other half kept
-        sigma = p.accel_noise / math.sqrt(dt)
         if s.accel_has_spare:
             z0 = s.accel_spare
             z1, z2, s.accel_rng = normal_pair(s.accel_rng)
@@ -335,9 +343,9 @@ def _sample_accel(s, p, R, v0, dt: float) -> None:
 
 
 @jit
-def _sample_gyro(s, p, dt: float) -> None:
-    """Gyro output = true rate + constant bias + white noise of density gyro_noise."""
-    sigma = p.gyro_noise / math.sqrt(dt)
+def _sample_gyro(s, p, sigma: float) -> None:
+    """Gyro output = true rate + constant bias + white noise of density gyro_noise (sigma: its
+    standard deviation per sample)."""
     for i in range(3):
         n = normal(s) * sigma if sigma > 0.0 else 0.0
         s.gyro[i] = s.omega[i] + p.gyro_bias[i] + n
