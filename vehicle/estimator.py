@@ -24,14 +24,16 @@ RING_COLS = 9
 def propagate(fw, fp, lx: float, ly: float, lz: float, c: float, gyro) -> None:
     """One step of (17)-(20) given this step's model moments l^B and collective thrust c."""
     dt = fp.dt
-    # (19)-(20): integrate the step-k estimates
+    # (19)-(20): integrate the step-k estimates (the angles read once, so that each one's sine
+    # and cosine come from one sincos)
+    theta, phi = fw.theta_hat, fw.phi_hat
     d = fw.ring[fw.ring_head]
     d[R_PHI] = fw.rate_hat[0] * dt
     d[R_THETA] = fw.rate_hat[1] * dt
     d[R_PSI] = fw.rate_hat[2] * dt
-    d[R_VX] = c * math.sin(fw.theta_hat) * dt  # (20)
-    d[R_VY] = -c * math.sin(fw.phi_hat) * dt  # (20), y analogue from (16)
-    d[R_VZ] = (c * math.cos(fw.theta_hat) * math.cos(fw.phi_hat) - fp.g) * dt
+    d[R_VX] = c * math.sin(theta) * dt  # (20)
+    d[R_VY] = -c * math.sin(phi) * dt  # (20), y analogue from (16)
+    d[R_VZ] = (c * math.cos(theta) * math.cos(phi) - fp.g) * dt
     integrate(fw, dt)
     if fw.pos_hat[2] < 0.0:  # the floor is known: the estimate does not sink through it
         fw.pos_hat[2] = 0.0
