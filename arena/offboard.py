@@ -105,7 +105,7 @@ def still_attitude(os, op, gap: float) -> bool:
     still = True
     for i in range(3):
         os.att_smooth[i] += a * _wrap(att[i] - os.att_smooth[i])
-        if abs(_wrap(os.att_smooth[i] - os.att_still[i])) > op.stationary_angle:
+        if _beyond(os.att_smooth[i] - os.att_still[i], op.stationary_angle):
             still = False
     return still
 
@@ -114,6 +114,21 @@ def still_attitude(os, op, gap: float) -> bool:
 def _wrap(a: float) -> float:
     """An angle difference in (-pi, pi]."""
     return math.atan2(math.sin(a), math.cos(a))
+
+
+WRAP_EXACT = 3.0  # rad: below this |a|, _wrap(a) is a to within 1e-15 rad
+WRAP_BAND = 1e-9  # rad: comparisons this close to their limit are made on _wrap itself
+
+
+@jit
+def _beyond(a: float, limit: float) -> bool:
+    """|_wrap(a)| > limit. Short of pi, _wrap(a) is a to within 1e-15 rad (sin, cos and atan2
+    are each correct to an ulp), so away from the limit the comparison is decided on |a| itself,
+    with the same outcome and without the three library calls."""
+    d = abs(a)
+    if d < WRAP_EXACT and abs(d - limit) > WRAP_BAND:
+        return d > limit
+    return abs(_wrap(a)) > limit
 
 
 @jit
