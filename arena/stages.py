@@ -182,8 +182,18 @@ def inside(gp, ob) -> bool:
 @jit
 def lost_control(gp, ob, mi) -> bool:
     """Outside the arena volume, or faster than its task ever asks plus ``speed_margin``."""
+    if not inside(gp, ob):
+        return True
+    # |v| <= sqrt(3) max |v_i| and the task asks at least its climb or descent: a vehicle slower
+    # than that bound is within the margin, decided without the square roots
+    w = max(abs(ob.vel[0]), abs(ob.vel[1]), abs(ob.vel[2]))
+    if SQRT3_UP * w <= max(gp.takeoff_speed, gp.land_speed) + gp.speed_margin:
+        return False
     v = math.sqrt(ob.vel[0] ** 2 + ob.vel[1] ** 2 + ob.vel[2] ** 2)
-    return not inside(gp, ob) or v > asked_speed(gp, mi) + gp.speed_margin
+    return v > asked_speed(gp, mi) + gp.speed_margin
+
+
+SQRT3_UP = math.sqrt(3.0) * (1.0 + 1e-12)  # above sqrt(3) by more than the rounding of |v|
 
 
 @jit
