@@ -166,10 +166,16 @@ def frame_received(os, op, frame, t_capture: float, t_now: float, upd) -> bool:
     return True
 
 
+@jit(inline="always")
+def command_pending(os, t: float) -> bool:
+    """The controller's next slot has come: :func:`command_due` would send a command now."""
+    return not (t < os.t_next_ctrl)
+
+
 @jit
 def command_due(os, op, ms, t: float, cmd) -> bool:
     """At ~60 Hz: fill cmd = (c, p, q, r, mocap_ok) and return True."""
-    if t < os.t_next_ctrl:
+    if not command_pending(os, t):
         return False
     nxt = os.t_next_ctrl + op.period
     if nxt <= t:  # a stall: this command stands for the missed ones; the next is on its own phase

@@ -334,6 +334,9 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
     mq = marker(mp)
     sigmas = plant.noise_sigmas(pp, dt)
     k = sm.k
+    # the next steps with a frame grab and a recorded row (multiples of their periods)
+    next_grab = -(-k // mocap_period) * mocap_period
+    next_row = -(-k // rec_every) * rec_every if rec_every > 0 else -1
     # the earliest arrival step in the queues: a queue is read only in a step something is due
     next_frame = _due(sm.q_frame)
     next_msg = min(_due(sm.q_cmd), _due(sm.q_upd))
@@ -345,10 +348,13 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
             gs.phase = fw.phase
         stages.supervise(gs, gp, ob, op, mi, t)
         # motion capture frame grab, then its trip to the ground station
-        if k % mocap_period == 0 and measure(ms, mp, ps.pos, ps.quat, frame, mq):
-            d = transit(lm)
-            if d >= 0.0:
-                next_frame = min(next_frame, _post(sm.q_frame, k + round(d / dt), t, frame, 7))
+        if k == next_grab:
+            next_grab += mocap_period
+            if measure(ms, mp, ps.pos, ps.quat, frame, mq):
+                d = transit(lm)
+                if d >= 0.0:
+                    due = _post(sm.q_frame, k + round(d / dt), t, frame, 7)
+                    next_frame = min(next_frame, due)
         # the ground station: frames in, updates and commands out
         if next_frame <= k:
             for j in range(QUEUE):
@@ -363,7 +369,7 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
                             due = _post(sm.q_upd, k + round(d / dt), ob.upd_seq, upd, 10)
                             next_msg = min(next_msg, due)
             next_frame = _due(sm.q_frame)
-        if stages.command(gs, ob, op, mi, t, cmd):
+        if offboard.command_pending(ob, t) and stages.command(gs, ob, op, mi, t, cmd):
             d = transit(lc)
             if d >= 0.0:
                 next_msg = min(next_msg, _post(sm.q_cmd, k + round(d / dt), ob.cmd_seq, cmd, 5))
@@ -392,7 +398,8 @@ def _run_one(ps, pp, fw, fp, ms, mp, ob, op, mi, gs, gp, lc, ld, lm, sm, n_steps
             _observe(ps, fw, sm, before, dt)
         if gp.task == stages.TRIAL:
             stages.trial_end(gs, gp, stages.at_rest(ps.on_floor, fw.phase), onset, t, dt)
-        if rec_every > 0 and k % rec_every == 0:
+        if k == next_row:
+            next_row += rec_every
             _record(rec[k // rec_every], ps, fw, t)
         k += 1
     sm.k = k
