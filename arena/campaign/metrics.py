@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from array import array
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,6 +19,7 @@ import numpy as np
 from arena.atomic import atomic_write
 from arena.campaign import analytic, compare
 from arena.campaign.runner import Result, Trial
+from arena.campaign.spec import Campaign
 from arena.sim import Rec
 from vehicle.firmware import transitions
 from vehicle.phases import (
@@ -215,10 +217,12 @@ def _first_impact(rec: np.ndarray, ps, t_on: float, dt_rec: float) -> tuple[floa
     return t_rec, float(np.sqrt(np.sum(prev[_VX : _VX + 3].astype(float) ** 2)))
 
 
-def from_batch(r: Result, t: Trial) -> Flown:
-    """A simulated trial: the kernel's exact measurements (arena.sim._observe) and the plant's
-    touchdown, with the 100 Hz recording for what needs a trajectory."""
-    b, i = r.batch, t.index
+def from_batch(r: Result, t: Trial, i: int | None = None) -> Flown:
+    """A simulated trial, on row ``i`` of the batch (default: its index): the kernel's exact
+    measurements (arena.sim._observe) and the plant's touchdown, with the 100 Hz recording for
+    what needs a trajectory."""
+    b = r.batch
+    i = t.index if i is None else i
     s, ps, fw = b.sim[i], b.ps[i], b.fw[i]
     dt = float(b.fp["dt"][i])
     rec = r.rec[i]
@@ -313,7 +317,7 @@ def row(f: Flown) -> dict[str, Any]:
 
 def trial_rows(r: Result) -> list[dict[str, Any]]:
     """The trials.csv rows of a simulator run."""
-    return [row(from_batch(r, t)) for t in r.trials]
+    return [row(from_batch(r, t, i)) for i, t in enumerate(r.trials)]
 
 
 def _fmt(name: str, value: Any) -> str:
@@ -326,32 +330,94 @@ def _fmt(name: str, value: Any) -> str:
 
 def write_trials_csv(path, rows: list[dict[str, Any]]) -> None:
     """DIR/trials.csv, atomically."""
-    names = names_of(rows)
     with atomic_write(path, newline="") as f:
-        w = csv.writer(f, lineterminator="\n")
-        w.writerow(names)
+        w = TrialsWriter(f, names_of(rows))
+        w.write(rows)
+
+
+class TrialsWriter:
+    """trials.csv rows written as they come, under a header fixed in advance (``names``, e.g.
+    from :func:`names_of`): a campaign flown in chunks streams its rows through one."""
+
+    def __init__(self, f, names: tuple[str, ...]) -> None:
+        self.names = names
+        self.w = csv.writer(f, lineterminator="\n")
+        self.w.writerow(names)
+
+    def write(self, rows: list[dict[str, Any]]) -> None:
+        names = self.names
         for row in rows:
-            w.writerow([_fmt(n, row[n]) for n in names])
+            self.w.writerow([_fmt(n, row[n]) for n in names])
 
 
-def _stats(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {
-        "count": len(rows),
-        "outcomes": {k: sum(r["outcome"] == k for r in rows) for k in OUTCOMES},
-        "mean": {},
-        "std": {},
-        "n": {},
-    }
-    if "profile" in names_of(rows):
-        imp = [float(r["impact_speed"]) for r in rows]
-        out["touchdown_at_most_1"] = sum(1 for v in imp if v <= SOFT_TOUCHDOWN)
-    for name in (n for n in names_of(rows) if n not in TEXT_COLUMNS + ID_COLUMNS):
-        x = np.array([float(r[name]) for r in rows], dtype=float)
-        x = x[~np.isnan(x)]
-        out["n"][name] = int(len(x))
-        out["mean"][name] = float(np.mean(x)) if len(x) else math.nan
-        out["std"][name] = float(np.std(x, ddof=1)) if len(x) > 1 else math.nan
-    return out
+NUMERIC = tuple(n for n in AIDED_NAMES if n not in TEXT_COLUMNS + ID_COLUMNS)
+"""Every column summary.json has statistics of, in trials.csv order."""
+
+
+class _Group:
+    """The trials of one case, variant and profile, column by column."""
+
+    def __init__(self, aided: bool) -> None:
+        self.aided = aided  # flown with a profile other than the paper's: the aided columns too
+        self.count = 0
+        self.outcomes = dict.fromkeys(OUTCOMES, 0)
+        self.columns = {n: array("d") for n in NUMERIC}
+
+    def add(self, row: dict[str, Any]) -> None:
+        self.count += 1
+        if row["outcome"] in self.outcomes:
+            self.outcomes[row["outcome"]] += 1
+        for n, col in self.columns.items():
+            col.append(float(row[n]))
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "count": self.count,
+            "outcomes": dict(self.outcomes),
+            "mean": {},
+            "std": {},
+            "n": {},
+        }
+        if self.aided:
+            imp = np.frombuffer(self.columns["impact_speed"], dtype=float)
+            out["touchdown_at_most_1"] = int(np.count_nonzero(imp <= SOFT_TOUCHDOWN))
+        names = AIDED_NAMES if self.aided else NAMES
+        for name in (n for n in names if n not in TEXT_COLUMNS + ID_COLUMNS):
+            x = np.frombuffer(self.columns[name], dtype=float)
+            x = x[~np.isnan(x)]
+            out["n"][name] = int(len(x))
+            out["mean"][name] = float(np.mean(x)) if len(x) else math.nan
+            out["std"][name] = float(np.std(x, ddof=1)) if len(x) > 1 else math.nan
+        return out
+
+
+class Tally:
+    """What summary.json needs of every trial, in columns per (case index, variant, profile), in
+    the order the rows come: a campaign's rows can be streamed through it and dropped."""
+
+    def __init__(self) -> None:
+        self.groups: dict[tuple[int, str, str], _Group] = {}
+
+    def add(self, t: Trial, row: dict[str, Any]) -> None:
+        profile = row.get("profile", "paper")
+        key = (t.case_index, row["variant"], profile)
+        if key not in self.groups:
+            self.groups[key] = _Group(profile != "paper")
+        self.groups[key].add(row)
+
+    def stats(self, case_index: int, variant: str, profile: str) -> dict[str, Any] | None:
+        g = self.groups.get((case_index, variant, profile))
+        return None if g is None else g.stats()
+
+    def typical(self, case_index: int, profile: str) -> int:
+        """Which model trial (its index in the case) has the case's median speed after the
+        hover, as fig5 picks it (the first when none has one)."""
+        x = np.frombuffer(self.groups[(case_index, "model", profile)].columns["speed_after_hover"])
+        ok = np.flatnonzero(~np.isnan(x))
+        if not len(ok):
+            return 0
+        order = ok[np.lexsort((ok, x[ok]))]
+        return int(order[(len(order) - 1) // 2])
 
 
 def _fault_dict(case) -> dict[str, Any] | None:
@@ -369,31 +435,36 @@ def _fault_dict(case) -> dict[str, Any] | None:
 
 
 def summarize(r: Result, rows: list[dict[str, Any]], source: str = "") -> dict[str, Any]:
+    """The summary.json document of a run and its rows (:func:`summary_of`)."""
+    tally = Tally()
+    for row, t in zip(rows, r.trials, strict=True):
+        tally.add(t, row)
+    profiles = list(dict.fromkeys(t.profile for t in r.trials))
+    ideal_too = any(t.variant == "ideal" for t in r.trials)
+    return summary_of(r.campaign, profiles, ideal_too, tally, source)
+
+
+def summary_of(
+    c: Campaign, profiles: list[str], ideal_too: bool, tally: Tally, source: str = ""
+) -> dict[str, Any]:
     """The summary.json document: per case, the statistics of every numeric column per variant,
     the paper's figure where there is one, and the prediction of eq (25)."""
-    c = r.campaign
     fw = c.firmware
     cases = []
-    profiles = list(dict.fromkeys(t.profile for t in r.trials))
     aided = profiles != ["paper"]
     for ci, case in enumerate(c.case):
-        mine = [row for row, t in zip(rows, r.trials, strict=True) if t.case_index == ci]
         entry: dict[str, Any] = {
             "name": case.name,
             "index": ci,
             "initial_speed": case.initial_speed,
             "fault": _fault_dict(case),
         }
-        first = [row for row in mine if row.get("profile", "paper") == profiles[0]]
-        entry.update(_stats([row for row in first if row["variant"] == "model"]))
-        ideal = [row for row in mine if row["variant"] == "ideal"]
+        entry.update(tally.stats(ci, "model", profiles[0]) or {})
+        ideal = tally.stats(ci, "ideal", "paper")
         if ideal:
-            entry["ideal"] = _stats(ideal)
+            entry["ideal"] = ideal
         if aided:
-            entry["profiles"] = {}
-            for p in profiles:
-                theirs = [row for row in mine if row["profile"] == p]
-                entry["profiles"][p] = _stats([r for r in theirs if r["variant"] == "model"])
+            entry["profiles"] = {p: tally.stats(ci, "model", p) for p in profiles}
         theta_trim = analytic.trim_pitch(c.vehicle_of(case), case.initial_speed)
         entry["analytic"] = analytic.prediction(
             case.initial_speed, fw.zeta, fw.omega_n, fw.hover_time, 0.0
@@ -412,7 +483,7 @@ def summarize(r: Result, rows: list[dict[str, Any]], source: str = "") -> dict[s
         "duration": c.duration,
         "lead_time": c.lead_time,
         "height": c.height,
-        "ideal_too": any(t.variant == "ideal" for t in r.trials),
+        "ideal_too": ideal_too,
         **({"profiles": profiles} if aided else {}),
         "nets": c.nets,
         "outcomes": OUTCOMES,

@@ -26,7 +26,7 @@ from arena.campaign.spec import IDEAL_VEHICLE, Campaign, Case
 from arena.missions import CIRCLE, LINE
 from arena.offboard import set_feedforward
 from mocap.model import set_noise
-from vehicle.config import firmware_fields
+from vehicle.config import Vehicle, firmware_fields
 from vehicle.errormodel import draw_accel_bias, draw_errors, set_plant
 from vehicle.firmware import LEARNT
 
@@ -97,35 +97,54 @@ def fault_fields(c: Campaign, case: Case) -> dict[str, float]:
     return out
 
 
-def trials_of(c: Campaign, ideal_too: bool = False) -> list[Trial]:
-    """The batch layout: profile-major, then variant, then case, then trial. A trial's draws
-    depend on its case and index only, so each profile flies the very same vehicles."""
-    out: list[Trial] = []
+def blocks(c: Campaign, ideal_too: bool = False) -> list[tuple[str, str, int, int]]:
+    """The batch layout as blocks of (profile, variant, case index, trials): profile-major, then
+    variant, then case, each block the case's trials in order."""
     profiles = c.profiles_of()
     # the ideal vehicle is the reference of the paper's controller (eq (25)): flown once, with the
     # paper's firmware (the aided profile's drag observer needs a vehicle with drag)
     layout = [(p, "model") for p in profiles] + ([("paper", "ideal")] if ideal_too else [])
-    for profile, variant in layout:
-        for ci, case in enumerate(c.case):
-            v = c.vehicle_of(case) if variant == "model" else IDEAL_VEHICLE
-            for ti in range(c.trials_of(case)):
-                seed = trial_seed(c.seed, ci, ti)
-                bias, gamma = draw_errors(seed, v)
-                out.append(
-                    Trial(
-                        len(out),
-                        variant,
-                        ci,
-                        case.name,
-                        ti,
-                        seed,
-                        case.initial_speed,
-                        tuple(float(x) for x in bias),
-                        tuple(float(x) for x in gamma),
-                        profile,
-                        tuple(float(x) for x in draw_accel_bias(seed, v)),
-                    )  # fmt: skip
-                )
+    return [(p, v, ci, c.trials_of(case)) for p, v in layout for ci, case in enumerate(c.case)]
+
+
+def count(c: Campaign, ideal_too: bool = False) -> int:
+    """How many trials the campaign flies."""
+    return sum(n for *_, n in blocks(c, ideal_too))
+
+
+def trials_of(
+    c: Campaign, ideal_too: bool = False, start: int = 0, stop: int | None = None
+) -> list[Trial]:
+    """Trials ``start`` to ``stop`` (default: all) of the batch layout (:func:`blocks`). A
+    trial's draws depend on its case and index only, so each profile flies the very same
+    vehicles, and a slice holds the same trials as the whole."""
+    out: list[Trial] = []
+    stop = count(c, ideal_too) if stop is None else stop
+    first = 0  # global index of the block's first trial
+    for profile, variant, ci, n in blocks(c, ideal_too):
+        if first >= stop:
+            break
+        case = c.case[ci]
+        v = c.vehicle_of(case) if variant == "model" else IDEAL_VEHICLE
+        for ti in range(max(0, start - first), min(n, stop - first)):
+            seed = trial_seed(c.seed, ci, ti)
+            bias, gamma = draw_errors(seed, v)
+            out.append(
+                Trial(
+                    first + ti,
+                    variant,
+                    ci,
+                    case.name,
+                    ti,
+                    seed,
+                    case.initial_speed,
+                    tuple(float(x) for x in bias),
+                    tuple(float(x) for x in gamma),
+                    profile,
+                    tuple(float(x) for x in draw_accel_bias(seed, v)),
+                )  # fmt: skip
+            )
+        first += n
     return out
 
 
@@ -137,16 +156,26 @@ def update_phase(seed: int, period: float) -> float:
     return float(np.random.default_rng([seed, 1]).uniform(0.0, period))
 
 
-def build(c: Campaign, ideal_too: bool = False) -> tuple[sim.Batch, list[Trial]]:
-    """A prepared batch (steady flight at each trial's start) and its row layout."""
-    trials = trials_of(c, ideal_too)
+def build(
+    c: Campaign, ideal_too: bool = False, trials: list[Trial] | None = None
+) -> tuple[sim.Batch, list[Trial]]:
+    """A prepared batch (steady flight at each trial's start) and its rows: ``trials`` (default:
+    every trial of the campaign), trial ``trials[j]`` on row j."""
+    if trials is None:
+        trials = trials_of(c, ideal_too)
     b = sim.new_batch(len(trials), seeds=np.array([t.seed for t in trials], dtype=np.int64))
     lk = c.link
-    for t in trials:
-        i = t.index
+    vehicle_of: dict[int, Vehicle] = {}  # each case's error model
+    fw_of: dict[tuple[int, str], dict] = {}  # the firmware fields of a case and profile
+    for i, t in enumerate(trials):
         case = c.case[t.case_index]
-        v = c.vehicle_of(case) if t.variant == "model" else IDEAL_VEHICLE
-        fw_fields = firmware_fields(c.firmware_of(case), t.profile)
+        if t.case_index not in vehicle_of:
+            vehicle_of[t.case_index] = c.vehicle_of(case)
+        v = vehicle_of[t.case_index] if t.variant == "model" else IDEAL_VEHICLE
+        key = (t.case_index, t.profile)
+        if key not in fw_of:
+            fw_of[key] = firmware_fields(c.firmware_of(case), t.profile)
+        fw_fields = fw_of[key]
         # the live vehicle process fills it alike
         set_plant(b.pp[i], v, t.gyro_bias, t.gamma, t.accel_bias)
         set_noise(b.mp[i], v)
