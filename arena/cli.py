@@ -11,6 +11,7 @@ import sys
 
 from arena import commands
 from arena.campaign import command as campaign_command
+from arena.campaign import figure_process
 from channels.args import UsageError
 from dashboard import command as dashboard_command
 
@@ -29,15 +30,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:2] == ["campaign", "run"]:
+        # matplotlib's import and the figure's layout overlap the parsing and the simulation
+        figure_process.prestart()
     try:
-        return int(args.func(args) or 0)
-    except UsageError as exc:
-        print(f"arena {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        try:
+            return int(args.func(args) or 0)
+        except UsageError as exc:
+            print(f"arena {args.command}: error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            return 130
+    finally:
+        figure_process.discard()
 
 
 if __name__ == "__main__":

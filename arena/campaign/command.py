@@ -75,7 +75,21 @@ def register(sub) -> None:
         "estimate, pose (200 Hz) and phase changes (simulator); the campaign's arena as "
         "`arena record` records it, each trial's vehicle and flight marked (--backend zenoh)",
     )
-    r.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    r.add_argument(
+        "--chunk",
+        type=int,
+        metavar="N",
+        help="simulator: fly N trials at a time (default 1000): a larger campaign is flown in "
+        "chunks and reduced to its rows as it goes, so memory holds one chunk's recordings",
+    )
+    r.add_argument(
+        "--jobs",
+        type=int,
+        metavar="N",
+        help="simulator: processes flying the chunks (default: one per core when there is more "
+        "than one chunk); the results do not depend on it",
+    )
+    r.add_argument("--quiet", action="store_true", help="no progress, no table")
     add_access_options(r)
     r.set_defaults(func=run_command)
 
@@ -136,37 +150,67 @@ def _connect(args) -> list[str] | None:
     return eps
 
 
+def _count(args, name: str, lo: int, hi: int) -> int | None:
+    value = getattr(args, name, None)
+    if value is not None and not lo <= value <= hi:
+        raise UsageError(f"--{name} {value}: must be in [{lo}, {hi}]")
+    return value
+
+
 def run_command(args) -> int:
-    from arena.campaign import metrics, runner, spec
+    from arena.campaign import figure_process
 
     t_start = time.perf_counter()
-    connect = _connect(args)
-    c = spec.load(args.file)
-    if args.backend == "zenoh":
-        return _run_live(args, c, connect, t_start)
-    if args.seed is not None:
-        if not 0 <= args.seed <= 2**63 - 1:
-            raise UsageError(f"--seed {args.seed}: must be in [0, 2**63 - 1]")
-        c = msgspec.structs.replace(c, seed=args.seed)
-    out = _out_dir(args.out)
-    ideal_too = bool(args.ideal_too or c.ideal_too)
-    if ideal_too and not c.ideal_too:
-        c = msgspec.structs.replace(c, ideal_too=True)
-
-    bar = None
-    if not args.quiet and sys.stderr.isatty():
-        n = sum(c.trials_of(k) for k in c.case) * (2 if ideal_too else 1)
-        bar = ProgressBar(f"{c.name}: {n} trials", c.duration)
     try:
-        result = runner.run(c, ideal_too, bar, record=bool(getattr(args, "record", False)))
-    finally:
-        if bar is not None:
-            bar.close()
+        connect = _connect(args)
+        if args.backend == "zenoh":
+            figure_process.discard()  # the live run draws its figures once it has flown
+            from arena.campaign import spec
 
-    t_metrics = time.perf_counter()
-    rows = metrics.trial_rows(result)
-    summary = metrics.summarize(result, rows, source=str(args.file))
-    table, t_fig, t_end = _write_outputs(out, result, rows, summary)
+            return _run_live(args, spec.load(args.file), connect, t_start)
+        return _run_sim(args, figure_process.take(), t_start)
+    finally:
+        figure_process.discard()
+
+
+def _run_sim(args, figures, t_start: float) -> int:
+    """--backend sim: one batch, or chunks of --chunk trials for a larger campaign."""
+    from arena.campaign import metrics, runner, spec, streaming
+
+    try:
+        chunk = _count(args, "chunk", 1, 100_000_000) or streaming.CHUNK
+        jobs = _count(args, "jobs", 1, 256)
+        c = spec.load(args.file)
+        if args.seed is not None:
+            if not 0 <= args.seed <= 2**63 - 1:
+                raise UsageError(f"--seed {args.seed}: must be in [0, 2**63 - 1]")
+            c = msgspec.structs.replace(c, seed=args.seed)
+        out = _out_dir(args.out)
+        ideal_too = bool(args.ideal_too or c.ideal_too)
+        if ideal_too and not c.ideal_too:
+            c = msgspec.structs.replace(c, ideal_too=True)
+        record = bool(getattr(args, "record", False))
+        n = runner.count(c, ideal_too)
+        figures.layout([len(c.case)] * len(c.profiles_of()))
+        if n > chunk and not record:  # --record keeps every trial's recording: one batch
+            return _run_chunked(args, c, ideal_too, out, chunk, jobs, figures, t_start)
+
+        bar = None
+        if not args.quiet and sys.stderr.isatty():
+            bar = ProgressBar(f"{c.name}: {n} trials", c.duration)
+        try:
+            result = runner.run(c, ideal_too, bar, record=record)
+        finally:
+            if bar is not None:
+                bar.close()
+
+        t_metrics = time.perf_counter()
+        rows = metrics.trial_rows(result)
+        summary = metrics.summarize(result, rows, source=str(args.file))
+        table, t_fig, t_end = _write_outputs(out, result, rows, summary, figures)
+    except BaseException:
+        figures.cancel()
+        raise
 
     if not args.quiet:
         print(table, end="")
@@ -179,34 +223,84 @@ def run_command(args) -> int:
     return 0
 
 
-def _write_outputs(out, result, rows: list[dict], summary: dict) -> tuple[str, float, float]:
+def _run_chunked(args, c, ideal_too, out, chunk, jobs, figures, t_start: float) -> int:
+    """A campaign of more than ``chunk`` trials (arena.campaign.streaming): trials.csv is written
+    as the chunks are flown, into the new set's directory."""
+    import os
+
+    from arena.campaign import compare, fig5, metrics, runner, streaming
+
+    n_chunks = len(streaming.spans(runner.count(c, ideal_too), chunk))
+    jobs = jobs if jobs is not None else min(os.cpu_count() or 1, n_chunks)
+    line = None if args.quiet else streaming.ProgressLine(c.name)
+    names = (*OUTPUTS[:-1], *fig5.file_names(c.profiles_of()))
+    with atomic_set(out, names) as new:
+        try:
+            s = streaming.run(
+                c, ideal_too, new / "trials.csv", chunk, jobs, line, source=str(args.file)
+            )
+        finally:
+            if line is not None:
+                line.close()
+        t_fig = time.perf_counter()
+        table = compare.markdown(s.summary)
+        metrics.write_summary_json(new / "summary.json", s.summary)
+        with atomic_write(new / "comparison.md") as f:
+            f.write(table)
+        figures.draw([(new / name, pic) for name, pic in s.pictures])
+        figures.finish()
+        t_end = time.perf_counter()
+    if not args.quiet:
+        print(table, end="")
+        print(
+            f"{c.name}: {s.trials} trials in {s.chunks} chunks of at most {chunk} on {jobs} "
+            f"process{'es' if jobs > 1 else ''}; flying and metrics {t_fig - t_start:.1f} s "
+            f"({s.trials / max(t_fig - t_start, 1e-9):.0f} trials/s), figure "
+            f"{t_end - t_fig:.2f} s, total {t_end - t_start:.1f} s -> "
+            f"{out}/{{{','.join(OUTPUTS)}}}",
+            file=sys.stderr,
+        )
+    return 0
+
+
+def _write_outputs(
+    out, result, rows: list[dict], summary: dict, figures=None
+) -> tuple[str, float, float]:
     """trials.csv, summary.json, comparison.md and fig5.png, the same for either backend, as one
     set: written into a temporary directory beside ``out`` and swapped into place at the end
     (arena.atomic.atomic_set: only these four files are replaced, the directory's other files
-    stay); returns the comparison table and when the figure started and ended."""
-    from arena.campaign import compare, fig5, metrics
+    stay); returns the comparison table and when the figure started and ended. The figures are
+    drawn by ``figures`` (arena.campaign.figure_process; default: a new one)."""
+    from arena.campaign import compare, fig5, figure_process, metrics
 
+    if figures is None:
+        figures = figure_process.take()
     table = compare.markdown(summary)
     live_log = getattr(result, "flight_log", None)
     recorded = getattr(result, "flight", None) is not None or live_log is not None
     names = (*OUTPUTS[:-1], *fig5.names(result), *(("trials.mcap",) if recorded else ()))
-    with atomic_set(out, names) as new:
-        if recorded:
-            from arena.campaign import recording
+    try:
+        with atomic_set(out, names) as new:
+            t_fig = time.perf_counter()
+            figures.draw([(new / name, pic) for name, pic in fig5.pictures(result, rows)])
+            if recorded:
+                from arena.campaign import recording
 
-            if live_log is not None:
-                where = recording.write_live(new / "trials.mcap", result)
-            else:
-                where = recording.write(new / "trials.mcap", result)
-            for row, t in zip(rows, result.trials, strict=True):
-                row["recording"] = where[t.index]
-        metrics.write_trials_csv(new / "trials.csv", rows)
-        metrics.write_summary_json(new / "summary.json", summary)
-        with atomic_write(new / "comparison.md") as f:
-            f.write(table)
-        t_fig = time.perf_counter()
-        fig5.write_all(new, result, rows)
-        t_end = time.perf_counter()
+                if live_log is not None:
+                    where = recording.write_live(new / "trials.mcap", result)
+                else:
+                    where = recording.write(new / "trials.mcap", result)
+                for row, t in zip(rows, result.trials, strict=True):
+                    row["recording"] = where[t.index]
+            metrics.write_trials_csv(new / "trials.csv", rows)
+            metrics.write_summary_json(new / "summary.json", summary)
+            with atomic_write(new / "comparison.md") as f:
+                f.write(table)
+            figures.finish()
+            t_end = time.perf_counter()
+    except BaseException:
+        figures.cancel()
+        raise
     return table, t_fig, t_end
 
 

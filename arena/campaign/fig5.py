@@ -83,11 +83,43 @@ def profiles_of(r: Result) -> list[str]:
     return list(dict.fromkeys(t.profile for t in r.trials))
 
 
+def file_names(profiles: list[str]) -> list[str]:
+    """The figure files of a run flown with ``profiles``: fig5.png for the first,
+    fig5_<profile>.png for the others."""
+    return ["fig5.png"] + [f"fig5_{p}.png" for p in profiles[1:]]
+
+
 def names(r: Result) -> list[str]:
-    """The figure files of a run: fig5.png for its first profile, fig5_<profile>.png for the
-    others."""
-    ps = profiles_of(r)
-    return ["fig5.png"] + [f"fig5_{p}.png" for p in ps[1:]]
+    """The figure files of a run (:func:`file_names`)."""
+    return file_names(profiles_of(r))
+
+
+def title_of(campaign: str, profile: str, profiles: list[str]) -> str:
+    """The figure's title."""
+    which = "" if profile == "paper" and len(profiles) == 1 else f", {profile} firmware"
+    return f"{campaign}: trajectories under the emergency controller{which} (cf. paper Fig. 5)"
+
+
+def picture_column(r: Result, rows: list[dict], k: int, title: str) -> Column:
+    """A case's column with trial ``k`` of the run (its position in r.trials) as the typical
+    trial; no paths yet."""
+    from arena.sim import Rec
+
+    d = _valid(r.rec[k])
+    t_on = float(r.batch.sim["t_onset"][k])
+    return Column(
+        title=title,
+        paths=[],
+        onsets=np.zeros((0, 2)),
+        typical=f"trial {rows[k]['trial']} ({rows[k]['outcome']})",
+        t=d[:, Rec.t] - (0.0 if math.isnan(t_on) else t_on),
+        phase=d[:, Rec.phase],
+        series=[
+            (d[:, Rec.vx], d[:, Rec.vx_hat]),
+            (np.degrees(d[:, Rec.theta]), np.degrees(d[:, Rec.theta_hat])),
+            (d[:, Rec.z], d[:, Rec.z_hat]),
+        ],
+    )
 
 
 def picture(r: Result, rows: list[dict], profile: str = "paper") -> Picture:
@@ -102,31 +134,14 @@ def picture(r: Result, rows: list[dict], profile: str = "paper") -> Picture:
             for i, t in enumerate(r.trials)
             if t.case_index == ci and t.variant == "model" and t.profile == profile
         ]
+        title = f"{case.name}\n{len(idx)} trials, v0 = {case.initial_speed:g} m/s"
+        col = picture_column(r, rows, _typical(rows, idx), title)
         # 50 Hz is plenty for a path
-        paths = [_valid(r.rec[i])[::2][:, [Rec.x, Rec.y, Rec.phase]] for i in idx]
+        col.paths = [_valid(r.rec[i])[::2][:, [Rec.x, Rec.y, Rec.phase]] for i in idx]
         onset = [i for i in idx if not math.isnan(float(r.batch.sim["t_onset"][i]))]
-        onsets = np.asarray(r.batch.sim["onset_pos"][onset], dtype=float)[:, :2]
-        k = _typical(rows, idx)
-        d = _valid(r.rec[k])
-        t_on = float(r.batch.sim["t_onset"][k])
-        columns.append(
-            Column(
-                title=f"{case.name}\n{len(idx)} trials, v0 = {case.initial_speed:g} m/s",
-                paths=paths,
-                onsets=onsets,
-                typical=f"trial {rows[k]['trial']} ({rows[k]['outcome']})",
-                t=d[:, Rec.t] - (0.0 if math.isnan(t_on) else t_on),
-                phase=d[:, Rec.phase],
-                series=[
-                    (d[:, Rec.vx], d[:, Rec.vx_hat]),
-                    (np.degrees(d[:, Rec.theta]), np.degrees(d[:, Rec.theta_hat])),
-                    (d[:, Rec.z], d[:, Rec.z_hat]),
-                ],
-            )
-        )
-    which = "" if profile == "paper" and len(profiles_of(r)) == 1 else f", {profile} firmware"
-    title = f"{c.name}: trajectories under the emergency controller{which} (cf. paper Fig. 5)"
-    return Picture(title, columns)
+        col.onsets = np.asarray(r.batch.sim["onset_pos"][onset], dtype=float)[:, :2]
+        columns.append(col)
+    return Picture(title_of(c.name, profile, profiles_of(r)), columns)
 
 
 def pictures(r: Result, rows: list[dict]) -> list[tuple[str, Picture]]:

@@ -398,9 +398,9 @@ class Tally:
     def __init__(self) -> None:
         self.groups: dict[tuple[int, str, str], _Group] = {}
 
-    def add(self, t: Trial, row: dict[str, Any]) -> None:
+    def add(self, case_index: int, row: dict[str, Any]) -> None:
         profile = row.get("profile", "paper")
-        key = (t.case_index, row["variant"], profile)
+        key = (case_index, row["variant"], profile)
         if key not in self.groups:
             self.groups[key] = _Group(profile != "paper")
         self.groups[key].add(row)
@@ -438,7 +438,7 @@ def summarize(r: Result, rows: list[dict[str, Any]], source: str = "") -> dict[s
     """The summary.json document of a run and its rows (:func:`summary_of`)."""
     tally = Tally()
     for row, t in zip(rows, r.trials, strict=True):
-        tally.add(t, row)
+        tally.add(t.case_index, row)
     profiles = list(dict.fromkeys(t.profile for t in r.trials))
     ideal_too = any(t.variant == "ideal" for t in r.trials)
     return summary_of(r.campaign, profiles, ideal_too, tally, source)
