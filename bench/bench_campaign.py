@@ -1,16 +1,18 @@
 """Time `arena campaign run campaigns/paper_fig5.toml` end to end, and the simulation separately.
 
-    .venv/bin/python bench/bench_campaign.py [--file campaigns/paper_fig5.toml] [--repeat 3]
+    .venv/bin/python bench/bench_campaign.py [--file campaigns/paper_fig5.toml] [--repeat 5]
                                              [--no-cold]
 
 Every measurement runs in a fresh process, as a user would run the command:
   * end to end: the `arena campaign run FILE --out TMP --quiet` wall time (interpreter start,
     imports, numba cache load, simulation, metrics, files, figure);
-  * stages: the same steps timed one by one inside a process;
+  * stages: the same steps timed one by one inside a process, the figure drawn in it too (the
+    command draws it in a process of its own, started with the command, so that matplotlib's
+    import and the figure's layout overlap the simulation: end to end is less than the sum);
   * warm = numba's on-disk cache is filled (the normal case), cold = an empty cache
     (NUMBA_CACHE_DIR pointed at a fresh directory, so the shared cache is not touched): the
     kernel is compiled in that run.
-Targets (issue 2): whole run < 10 s, simulation < 2 s with the cache warm.
+Targets: end to end <= 1.5 s, simulation < 2 s, with the cache warm.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ROOT / "campaigns" / "paper_fig5.toml"
-TARGET_TOTAL, TARGET_SIM = 10.0, 2.0
+TARGET_TOTAL, TARGET_SIM = 1.5, 2.0
 
 
 def stages(file: str, out: str) -> dict:
@@ -110,7 +112,7 @@ def _row(label: str, t: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--file", default=str(DEFAULT))
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-cold", action="store_true")
     ap.add_argument("--stages", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
@@ -148,8 +150,9 @@ def main() -> None:
     )
     print(
         f"end to end `arena campaign run`, warm: median {statistics.median(walls):.2f} s, "
-        f"best {min(walls):.2f} s   target < {TARGET_TOTAL:g} s: "
-        f"{'ok' if min(walls) < TARGET_TOTAL else 'MISSED'}"
+        f"best {min(walls):.2f} s   target <= {TARGET_TOTAL:g} s: "
+        f"{'ok' if statistics.median(walls) <= TARGET_TOTAL else 'MISSED'} (median)"
+        f"   load average now {os.getloadavg()[0]:.1f}"
     )
     if cold_wall is not None:
         print(

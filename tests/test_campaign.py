@@ -340,21 +340,21 @@ def test_outputs_replace_the_previous_set_as_one_and_keep_other_files(small, tmp
     out = tmp_path / "out"
     old = _old_set_with_own_files(small, out)
     assert set(old) == set(command.OUTPUTS) and old["trials.csv"] != new["trials.csv"]
-    # interrupted while the new set is being written (its last file, the figure): the previous
-    # complete set stays, nothing of the new one shows
-    from arena.campaign import fig5
+    # interrupted while the new set is being written (its last file, the figure, saved by the
+    # figure process): the previous complete set stays, nothing of the new one shows
+    from arena.campaign.figure_process import FigureProcess
 
-    real = fig5.write
+    real = FigureProcess.finish
 
-    def interrupted(path, *a, **k):
-        real(path, *a, **k)
+    def interrupted(self):
+        real(self)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(fig5, "write", interrupted)
+    monkeypatch.setattr(FigureProcess, "finish", interrupted)
     assert _run_cli([str(f), "--out", str(out), "--quiet"]) == 130
     assert _set_of(out) == old
     _own_files_kept(out)
-    monkeypatch.setattr(fig5, "write", real)
+    monkeypatch.setattr(FigureProcess, "finish", real)
     # a complete run: the new set at once, the user's files still there
     assert _run_cli([str(f), "--out", str(out), "--quiet"]) == 0
     assert _set_of(out) == new
