@@ -166,7 +166,7 @@ def test_a_failing_figure_process_names_its_error(tmp_path):
 
 def test_figure_process_without_a_request_exits_quietly():
     p = subprocess.run(
-        [sys.executable, "-m", "arena.campaign.figure_process"],
+        [sys.executable, "-m", "arena.campaign.figure_process", "0", "1"],
         input=pickle.dumps(("layout", [2])),
         capture_output=True,
         cwd=ROOT,

@@ -171,28 +171,32 @@ def _phase_lines(ax, paths, lw: float = 1.2) -> None:
         ax.add_collection(LineCollection(lines, colors=colors, linewidths=lw))
 
 
-def layout(ncase: int) -> tuple[Figure, np.ndarray]:
+def layout(ncase: int, columns: range | None = None) -> tuple[Figure, np.ndarray]:
     """The figure of ``ncase`` cases before its data: axes, labels, grid, legend. What does not
-    depend on the data is made here, while the simulation runs."""
+    depend on the data is made here, while the simulation runs.
+
+    ``columns``: lay out only these cases' axes (default: all), the others are None. A part
+    holding the first column holds the legend and the title too: parts drawn on the same
+    canvas size make the figure between them (arena.campaign.figure_process)."""
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
+    columns = range(ncase) if columns is None else columns
     width = 3.3 * ncase + 0.9
     fig = Figure(figsize=(width, 11.0))
     # fixed margins: constrained layout would cost more than everything else here
-    axes = fig.subplots(
-        4, ncase, squeeze=False,
-        gridspec_kw={
-            "height_ratios": [1.6, 1, 1, 1], "left": 0.75 / width, "right": 1 - 0.2 / width,
-            "top": 0.92, "bottom": 0.08, "wspace": 0.3, "hspace": 0.38,
-        },
+    grid = fig.add_gridspec(
+        4, ncase, height_ratios=[1.6, 1, 1, 1], left=0.75 / width, right=1 - 0.2 / width,
+        top=0.92, bottom=0.08, wspace=0.3, hspace=0.38,
     )  # fmt: skip
-    for ci in range(ncase):
-        axes[0, ci].set_xlabel("x (m)")
-        if ci == 0:
-            axes[0, ci].set_ylabel("y (m)")
+    axes = np.full((4, ncase), None, dtype=object)
+    for ci in columns:
         for row in range(4):
-            ax = axes[row, ci]
+            axes[row, ci] = ax = fig.add_subplot(grid[row, ci])
+            if row == 0:
+                ax.set_xlabel("x (m)")
+                if ci == 0:
+                    ax.set_ylabel("y (m)")
             ax.grid(alpha=0.3)
             if row and ci == 0:
                 ax.set_ylabel(SERIES_LABELS[row - 1])
@@ -200,6 +204,8 @@ def layout(ncase: int) -> tuple[Figure, np.ndarray]:
                 ax.set_xlabel("time after onset (s)")
             ax.xaxis.get_major_ticks(TICKS_AHEAD)
             ax.yaxis.get_major_ticks(TICKS_AHEAD)
+    if 0 not in columns:
+        return fig, axes
     handles = [Line2D([], [], color=col, lw=2) for col in PHASE_COLORS]
     handles.append(Line2D([], [], color="0.25", ls="--", lw=1))
     fig.legend(
@@ -213,10 +219,15 @@ def layout(ncase: int) -> tuple[Figure, np.ndarray]:
     return fig, axes
 
 
-def draw(p: Picture, laid_out: tuple[Figure, np.ndarray] | None = None) -> Figure:
-    """The figure of ``p``, into ``laid_out`` (from :func:`layout`) when given."""
-    fig, axes = laid_out if laid_out is not None else layout(len(p.columns))
-    for ci, col in enumerate(p.columns):
+def draw(
+    p: Picture, laid_out: tuple[Figure, np.ndarray] | None = None, columns: range | None = None
+) -> Figure:
+    """The figure of ``p``, into ``laid_out`` (from :func:`layout`) when given; only the cases
+    ``columns`` (default: all), the title with the first."""
+    columns = range(len(p.columns)) if columns is None else columns
+    fig, axes = laid_out if laid_out is not None else layout(len(p.columns), columns)
+    for ci in columns:
+        col = p.columns[ci]
         ax = axes[0, ci]
         _phase_lines(ax, [(d[:, 0], d[:, 1], d[:, 2]) for d in col.paths])
         if len(col.onsets):
@@ -234,8 +245,32 @@ def draw(p: Picture, laid_out: tuple[Figure, np.ndarray] | None = None) -> Figur
             ax.axvline(0.0, color="0.5", lw=0.6, ls=":")
             if row == 1:
                 ax.set_title(col.typical, fontsize=8)
-    fig.suptitle(p.title)
+    if 0 in columns:
+        fig.suptitle(p.title)
     return fig
+
+
+def pixels(fig: Figure, dpi: int = 100) -> np.ndarray:
+    """The figure rendered: (height, width, 4) RGBA bytes."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig.set_dpi(dpi)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba()).copy()
+
+
+def save_pixels(rgba: np.ndarray, path, dpi: int = 100) -> None:
+    """Save rendered pixels as :func:`save` saves the figure (the same PNG bytes)."""
+    from matplotlib.image import imsave
+
+    from arena.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        imsave(
+            tmp, rgba, format="png", dpi=dpi, metadata={"Software": None},
+            pil_kwargs={"compress_level": 1},
+        )  # fmt: skip
 
 
 def save(fig: Figure, path, dpi: int = 100) -> None:
