@@ -2,9 +2,9 @@
 
 Importing matplotlib and laying out the figure's axes take as long as simulating the paper's
 campaign, and drawing it as long again. The command therefore starts these processes as it
-starts (:func:`prestart`), one per part of the figure's columns (two on a machine with two cores
-or more): while the simulator runs, each imports matplotlib and, once told the number of cases,
-lays out its part's axes and tick marks (:func:`arena.campaign.fig5.layout`). The command then
+starts (:func:`prestart`), one per part of the figure's columns (PARTS, by default one; the
+environment variable ARENA_FIGURE_PROCESSES sets it): while the simulator runs, each imports
+matplotlib and, once told the number of cases, lays out its part's axes and tick marks (:func:`arena.campaign.fig5.layout`). The command then
 sends the pictures (:class:`arena.campaign.fig5.Picture`, plain arrays); each process draws its
 columns on a canvas of the whole figure's size, the others hand their pixels to the first, which
 takes the darker of each pixel (the parts draw on white and never overlap: the same pixels as
@@ -34,8 +34,10 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from arena.campaign.fig5 import Picture
 
-PARTS = 2 if (os.cpu_count() or 1) >= 2 else 1
-"""Processes a figure is drawn by."""
+PARTS = int(os.environ.get("ARENA_FIGURE_PROCESSES", "1"))
+"""Processes a figure is drawn by. One: on the 2-core machine the command measured best with
+one, since a second one's matplotlib import takes CPU from the simulation; two or more pay on
+more cores, or on a figure of many cases."""
 
 
 class FigureError(RuntimeError):
