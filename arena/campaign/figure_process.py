@@ -4,11 +4,12 @@ Importing matplotlib and laying out the figure's axes take as long as simulating
 campaign, and drawing it as long again. The command therefore starts these processes as it
 starts (:func:`prestart`), one per part of the figure's columns (PARTS, by default one; the
 environment variable ARENA_FIGURE_PROCESSES sets it): while the simulator runs, each imports
-matplotlib and, once told the number of cases, lays out its part's axes and tick marks (:func:`arena.campaign.fig5.layout`). The command then
-sends the pictures (:class:`arena.campaign.fig5.Picture`, plain arrays); each process draws its
-columns on a canvas of the whole figure's size, the others hand their pixels to the first, which
-takes the darker of each pixel (the parts draw on white and never overlap: the same pixels as
-one process drawing everything) and saves the PNG.
+matplotlib and, once told the number of cases, lays out its part's axes and tick marks
+(:func:`arena.campaign.fig5.layout`). The command then sends the pictures
+(:class:`arena.campaign.fig5.Picture`, plain arrays); each process draws its columns on a canvas
+of the whole figure's size, the others hand their pixels to the first, which takes the darker of
+each pixel (the parts draw on white and never overlap: the same pixels as one process drawing
+everything) and saves the PNG.
 
 The parent talks to a child through its stdin, in pickles: ``("layout", [ncase, ...])``, then
 ``("draw", [(path, picture), ...], parts_dir)``, and to the first child, once the others are
