@@ -101,6 +101,11 @@ def test_the_rules_follow_the_key_schema(tmp_path):
     assert not may_put("observer", cmd) and not may_put("vehicle-v02", cmd)
     assert may_put("vehicles-v01-v02", tel) and may_put("vehicle-v01", tel)
     assert not may_put("vehicle-v02", tel) and not may_put("ground", tel)
+    bcmd, btel = keys.batch("fma", "v01", "cmd"), keys.batch("fma", "v01", "telemetry")
+    assert may_put("ground", bcmd) and not may_put("vehicle-v01", bcmd)
+    assert not may_put("operator", bcmd) and not may_put("observer", bcmd)
+    assert may_put("vehicles-v01-v02", btel) and not may_put("vehicle-v02", btel)
+    assert not may_put("ground", btel) and not may_put("operator", btel)
     fault = keys.fault("fma", "kill", "v01")
     assert may_put("operator", fault) and not may_put("observer", fault)
     assert not may_put("ground", fault) and not may_put("vehicle-v01", fault)
@@ -154,10 +159,13 @@ def test_non_owners_cannot_fly_lock_out_or_kill_a_vehicle(arena):
     rogue = arena.session_as("ground")  # a ground credential, not the vehicles' owner
     arena.run_on(ids, 1.0, "1 s of hover")
     t0 = {v: arena.clock(v) for v in ids}
-    key = keys.cmd(arena.arena, "v01")
+    key, bkey = keys.cmd(arena.arena, "v01"), keys.batch(arena.arena, "v01", "cmd")
     for i in range(200):  # 1 s of full thrust with "newer" sequence numbers than anyone's
+        row = (2**62 + i, 13.81, 0.0, 0.0, 0.0, True)  # and the same as a ground station's batch
+        batch = msg.encode(msg.CommandBatch(seq=i + 1, ids=["v01"], rows=[row]))
         for s in (observer, other_vehicle, rogue):
             s.put(key, _cmd(2**62 + i, 13.81))
+            s.put(bkey, batch)
         time.sleep(0.005)  # the attack's own pace
     rogue.put(key, _cmd(2**62, 0.0))  # seq poisoning, command and update
     poison = msg.StateUpdate(
@@ -167,7 +175,7 @@ def test_non_owners_cannot_fly_lock_out_or_kill_a_vehicle(arena):
     observer.put(keys.fault(arena.arena, "kill", "v01"), b"")  # no fault from an observer
     ev = faults.encode(faults.make_fault("kill", "v01", source="test"))
     observer.put(faults.event_key(arena.arena, faults.decode_event(ev)), ev)
-    arena.wait(lambda: arena.tel["v01"].foreign >= 200, 20.0, "the rogue ground's commands")
+    arena.wait(lambda: arena.tel["v01"].foreign >= 400, 20.0, "the rogue ground's commands")
     arena.holds(
         lambda: arena.all_flying(ids) and abs(arena.truth["v01"][-1].z - 1.0) < 0.15,
         ids,
