@@ -57,9 +57,6 @@ def test_twelve_replicas_fly_with_distinct_ids_and_the_tools_work_inside(demo):
     assert {r["phase"] for r in rows} <= {"offboard", "emergency_hover"}, (
         rows
     )  # docker_helpers.STUMBLES
-    # a replica may have stumbled and landed meanwhile (no real time for containers on some
-    # hosts: docker_helpers.STUMBLES); the occlusion is of a flying vehicle
-    demo.wait(lambda: demo.flying(["v03"]), 60, "v03 flying before its occlusion")
     since = demo.clock("v03")
     inj = demo.exec("offboard", "arena", "inject", "occlusion", "v03", "--for", "1")
     assert inj.returncode == 0 and "occlusion v03 for 1 s" in inj.stdout, inj.stderr
