@@ -218,23 +218,6 @@ class UpdateBatch(msgspec.Struct, frozen=True, tag="update-batch"):
     schema: Schema = SCHEMA
 
 
-def command_of(batch: CommandBatch, j: int) -> Command:
-    """Row j of a command batch as the :class:`Command` it stands for."""
-    seq, c, p, q, r, ok = batch.rows[j]
-    return Command(
-        seq=seq, c=c, p=p, q=q, r=r, mocap_ok=ok, sent_ns=batch.sent_ns, lease=batch.lease
-    )
-
-
-def update_of(batch: UpdateBatch, j: int) -> StateUpdate:
-    """Row j of an update batch as the :class:`StateUpdate` it stands for."""
-    seq, x, y, z, vx, vy, vz, phi, theta, psi, still = batch.rows[j]
-    return StateUpdate(
-        seq=seq, x=x, y=y, z=z, vx=vx, vy=vy, vz=vz, phi=phi, theta=theta, psi=psi,
-        stationary=still, lease=batch.lease,
-    )  # fmt: skip
-
-
 class Transition(msgspec.Struct, frozen=True):
     """One supervisor transition of Fig. 4: when, from which phase, to which, and why."""
 

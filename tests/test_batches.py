@@ -38,9 +38,9 @@ def _rows(n: int, c: float = 1.0) -> list[tuple]:
 def test_batches_round_trip_and_bad_ones_are_refused() -> None:
     cb = msg.CommandBatch(seq=1, ids=["v01", "v02"], rows=_rows(2), sent_ns=5, lease=7)
     back = msg.decode(msg.encode(cb), msg.CommandBatch)
-    assert back == cb and msg.command_of(back, 1).c == 1.0 and msg.command_of(back, 1).lease == 7
+    assert back == cb and back.rows[1][1] == 1.0 and back.lease == 7
     ub = msg.UpdateBatch(seq=1, ids=["v01"], rows=[(3, 0, 0, 1, 0, 0, 0, 0, 0, 0, False)])
-    assert msg.update_of(msg.decode(msg.encode(ub), msg.UpdateBatch), 0).z == 1.0
+    assert msg.decode(msg.encode(ub), msg.UpdateBatch).rows[0][3] == 1.0  # z
     zero = dict.fromkeys(("t", "x", "y", "z", "vx", "vy", "vz", "phi", "theta", "psi"), 0.0)
     tel = msg.Telemetry(
         seq=1, id="v01", phase="idle", reason="none", cmd_age=math.inf, update_age=math.inf,

@@ -120,6 +120,20 @@ class ProgressBar:
         self.stream.flush()
 
 
+def _options(args, c):
+    """The campaign as the command line amends it (``--seed``, ``--ideal-too``), its output
+    directory, and whether the ideal twins fly too."""
+    if args.seed is not None:
+        if not 0 <= args.seed <= 2**63 - 1:
+            raise UsageError(f"--seed {args.seed}: must be in [0, 2**63 - 1]")
+        c = msgspec.structs.replace(c, seed=args.seed)
+    out = _out_dir(args.out)
+    ideal_too = bool(args.ideal_too or c.ideal_too)
+    if ideal_too and not c.ideal_too:
+        c = msgspec.structs.replace(c, ideal_too=True)
+    return c, out, ideal_too
+
+
 def _out_dir(path: str) -> Path:
     out = Path(path)
     if out.exists() and not out.is_dir():
@@ -181,14 +195,7 @@ def _run_sim(args, figures, t_start: float) -> int:
         chunk = _count(args, "chunk", 1, 100_000_000) or streaming.CHUNK
         jobs = _count(args, "jobs", 1, 256)
         c = spec.load(args.file)
-        if args.seed is not None:
-            if not 0 <= args.seed <= 2**63 - 1:
-                raise UsageError(f"--seed {args.seed}: must be in [0, 2**63 - 1]")
-            c = msgspec.structs.replace(c, seed=args.seed)
-        out = _out_dir(args.out)
-        ideal_too = bool(args.ideal_too or c.ideal_too)
-        if ideal_too and not c.ideal_too:
-            c = msgspec.structs.replace(c, ideal_too=True)
+        c, out, ideal_too = _options(args, c)
         record = bool(getattr(args, "record", False))
         n = runner.count(c, ideal_too)
         figures.layout([len(c.case)] * len(c.profiles_of()))
@@ -307,14 +314,7 @@ def _write_outputs(
 def _run_live(args, c, connect, t_start: float) -> int:
     from arena.campaign import live
 
-    if args.seed is not None:
-        if not 0 <= args.seed <= 2**63 - 1:
-            raise UsageError(f"--seed {args.seed}: must be in [0, 2**63 - 1]")
-        c = msgspec.structs.replace(c, seed=args.seed)
-    out = _out_dir(args.out)
-    ideal_too = bool(args.ideal_too or c.ideal_too)
-    if ideal_too and not c.ideal_too:
-        c = msgspec.structs.replace(c, ideal_too=True)
+    c, out, ideal_too = _options(args, c)
     live.check_campaign(c)  # refuse what cannot fly live before starting anything
 
     bar = None
