@@ -64,11 +64,28 @@ MARKS = [
     pytest.mark.skipif(REASON is not None, reason=REASON or ""),
 ]
 """The marks of every test module that runs the compose files."""
-STUMBLES = """Where a container may not schedule in real time (a cgroup-v1 host with real-time group
-scheduling gives Docker's containers no real-time budget: this test machine), Docker's own work
-(an exec, a kill) can hold a vehicle's loop or the ground station past the 50 ms timeouts: a
-vehicle enters the emergency hover for a few ms and is back under offboard control at once. The
-tests allow those stumbles, and no more: no vehicle may land."""
+STUMBLES = """Docker's own work (an exec, a kill) can hold a vehicle's loop or the ground station
+past the 50 ms timeouts on two saturated cores even with real time: a vehicle enters the
+emergency hover for a few ms and is back under offboard control at once. The tests allow those
+stumbles, and no more: no vehicle may land."""
+
+RT_GROUPS = Path("/sys/fs/cgroup/cpu/cpu.rt_runtime_us")
+"""Present on a cgroup-v1 kernel with real-time group scheduling: there a container takes
+SCHED_FIFO only within a real-time budget (docker/realtime.sh, docker/compose.realtime.yaml)."""
+REALTIME = {"compose.yaml": "compose.realtime.yaml",
+            "compose.vehicles.yaml": "compose.vehicles.realtime.yaml"}  # fmt: skip
+"""The real-time override of each base file, used where :data:`RT_GROUPS` exists, as a user of
+such a host would (docs/live.md#docker)."""
+_rt_budget: list[str] = []
+
+
+def realtime_budget() -> None:
+    """docker/realtime.sh once per test session: Docker's parent cgroup gets a real-time budget."""
+    if _rt_budget:
+        return
+    r = subprocess.run([str(DOCKER / "realtime.sh")], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    _rt_budget.append(r.stderr.strip())
 
 
 NICE = ["nice", "-n", "19"]
@@ -101,6 +118,9 @@ class Project:
         self.tmp = Path(tmp)
         self.port = free_port()
         self.env = {**os.environ, "ARENA_DASHBOARD_PORT": str(free_port()), **(env or {})}
+        if RT_GROUPS.exists():
+            realtime_budget()
+            files = [*files, *(REALTIME[f] for f in files if f in REALTIME)]
         self.files = [str(DOCKER / f) for f in files]
         if publish:
             over = self.tmp / f"{name}-router-port.yaml"

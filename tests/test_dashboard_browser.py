@@ -5,7 +5,8 @@ process of its own on a free loopback port, as `arena up --vehicles 2 --mission 
 them; `arena dashboard --connect ... --port Q` serves the page; Playwright drives Debian's
 chromium. The test
 
-1. selects v01 by clicking it in the 3D scene, then v02 from the vehicle list,
+1. selects v02 from the vehicle list, v01 by clicking it in the 3D scene, then v02 from the list
+   again (each a change of selection, so no step passes on the dashboard's initial choice),
 2. kills v02 from the page: its liveliness token goes (seen by the test's own liveliness
    subscriber) and the page's fleet row and banner say it is lost, not its last phase,
 3. clicks "Occlude" for v01: v01's own telemetry (the test's Zenoh subscriber) shows it in the
@@ -34,14 +35,17 @@ fleet stumble (a starved vehicle's command timeout) cannot end the emergency ear
 is the last one into the emergency hover before the red row's time.
 
 Selecting by a click in the 3D scene: the test clicks where v01 is drawn (its position
-projected through the dashboard's initial camera onto the page's canvas) and waits for the page
-to name v01 selected. The scene keeps its nodes (a node removed and re-added between pointer-down
-and pointer-up loses the click in viser 1.1.1) and picks the vehicle on the server from the
-click's ray, so a click on a vehicle is one selection, whatever else the fleet does meanwhile.
+projected through the dashboard's initial camera onto the page's canvas), once v01 has settled at
+its hover point and a screenshot of that spot holds its blue (under load the fleet table is up
+seconds before the software-rendered scene's first frame), and waits for the page to name v01
+selected. The scene keeps its nodes (a node removed and re-added between pointer-down and
+pointer-up loses the click in viser 1.1.1) and picks the vehicle on the server from the click's
+ray, so a click on a vehicle is one selection, whatever else the fleet does meanwhile.
 """
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
 import time
@@ -50,6 +54,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 from playwright import sync_api as playwright_api
 
 from dashboard.scene import CAMERA_FOV_DEG, CAMERA_LOOK_AT, CAMERA_POSITION
@@ -200,7 +205,13 @@ def wait_dom(page, selector: str, what: str) -> dict:
     state the page shows only briefly is still seen); its data-* attributes, read in that same
     check so they belong to the state that matched."""
     r = page.evaluate(WAIT_JS, ["selector", selector, "", DEADLINE * 1e3])
-    assert r is not None, f"page never showed {what} ({selector}):\n{fleet_text(page)}"
+    if r is None:
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.screenshot(path=str(ARTIFACTS / "dashboard-failed.png"))
+    assert r is not None, (
+        f"page never showed {what} ({selector}; test-artifacts/dashboard-failed.png):\n"
+        f"{fleet_text(page)}"
+    )
     return r
 
 
@@ -231,6 +242,40 @@ def screen_point(page, p) -> tuple[float, float]:
     aspect = box["width"] / box["height"]
     nx, ny = (d @ r) / ((d @ f) * t * aspect), (d @ u) / ((d @ f) * t)
     return box["x"] + (nx + 1) / 2 * box["width"], box["y"] + (1 - ny) / 2 * box["height"]
+
+
+def select_from_list(page, vid: str) -> None:
+    """Pick ``vid`` in the Vehicle dropdown and wait for the page to name it selected."""
+    page.get_by_label("Vehicle", exact=True).click()
+    page.get_by_role("option", name=vid, exact=True).click()
+    wait_dom(page, f'#arena-vehicle-info[data-selected="{vid}"]', f"{vid} selected")
+
+
+def settled(t) -> bool:
+    """Hovering still: under 5 cm/s in every axis, so where it is drawn is where it stays."""
+    return t.phase == "offboard" and max(abs(t.vx), abs(t.vy), abs(t.vz)) < 0.05
+
+
+def wait_drawn(page, xy: tuple[float, float], what: str, half: int = 4) -> None:
+    """Wait until the page has drawn an offboard (blue) vehicle around page point ``xy``: the
+    canvas has rendered the fleet through the initial camera, so a click there lands on it. Under
+    load the fleet table can be up seconds before the software-rendered scene has its first frame
+    or its camera."""
+    x, y = round(xy[0]) - half, round(xy[1]) - half
+    clip = {"x": x, "y": y, "width": 2 * half + 1, "height": 2 * half + 1}
+    t0 = time.monotonic()
+    while True:
+        img = np.asarray(Image.open(io.BytesIO(page.screenshot(clip=clip))).convert("RGB"), int)
+        r, g, b = img[..., 0], img[..., 1], img[..., 2]
+        if np.any((b > r + 60) & (b > g + 40)):  # the lit (30, 100, 230), not the grey nets
+            return
+        if time.monotonic() - t0 > DEADLINE:
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "dashboard-undrawn.png"))
+            raise AssertionError(
+                f"the scene never drew {what} at {xy} (test-artifacts/dashboard-undrawn.png); "
+                f"colours there: {np.unique(img.reshape(-1, 3), axis=0).tolist()[:8]}"
+            )
 
 
 def fleet_text(page) -> str:
@@ -289,14 +334,19 @@ def test_dashboard_in_a_browser_selects_kills_occludes_and_clears(tmp_path):
                 dismiss_webgl_notice(page)
                 mark("page shows the fleet")
 
-                # 1. select v01 by clicking it in the 3D scene, then v02 from the vehicle list
+                # 1. v02 from the vehicle list, then v01 by clicking it in the 3D scene, then v02
+                # from the list again: each a change of the selection the page must show
+                select_from_list(page, "v02")
+                # where v01 is now, settled at its hover point (it may still have been climbing when
+                # the page came up, and the test's view is only as fresh as its last poll)
+                watcher.wait(lambda: settled(watcher.tel["v01"]), "v01 settled in its hover")
                 v = watcher.tel["v01"]
-                page.mouse.click(*screen_point(page, (v.x, v.y, v.z)))
+                at = screen_point(page, (v.x, v.y, v.z))
+                wait_drawn(page, at, "v01")
+                page.mouse.click(*at)
                 wait_dom(page, '#arena-vehicle-info[data-selected="v01"]', "v01 clicked")
                 mark("selected v01 by a click in the scene")
-                page.get_by_label("Vehicle", exact=True).click()
-                page.get_by_role("option", name="v02", exact=True).click()
-                wait_dom(page, '#arena-vehicle-info[data-selected="v02"]', "v02 selected")
+                select_from_list(page, "v02")
                 mark("selected v02 from the list")
                 wait_text(page, "arena-vehicle-info", "firmware paper")  # its profile
 

@@ -257,6 +257,34 @@ def test_two_hosts_of_twelve_get_distinct_ids_and_pads(monkeypatch):
     assert len({pads.spawn_position(v) for v in ground + air}) == 24
 
 
+def _us(text: str) -> float:
+    """A compose duration ("450us", "10ms") in microseconds."""
+    m = re.fullmatch(r"(\d+)(us|ms)", str(text))
+    assert m, f"not a duration in us or ms: {text!r}"
+    return int(m.group(1)) * (1000 if m.group(2) == "ms" else 1)
+
+
+@pytest.mark.parametrize(
+    "base, over, fleet",
+    [("compose.yaml", "compose.realtime.yaml", 12), ("compose.vehicles.yaml",
+      "compose.vehicles.realtime.yaml", 12)],
+)  # fmt: skip
+def test_realtime_overrides_fit_the_budget_realtime_sh_gives(base, over, fleet):
+    """Each real-time service of the base file has a share; the twelve-vehicle demo's shares add
+    up to no more than docker/realtime.sh's default budget (the kernel refuses a container past
+    it); a share is under its 10 ms period."""
+    services = load_compose(ROOT / "docker" / base)["services"]
+    shares = load_compose(ROOT / "docker" / over)["services"]
+    rt = {n for n, s in services.items() if "SYS_NICE" in s.get("cap_add", [])}
+    assert set(shares) == rt, (set(shares), rt)
+    m = re.search(r"RUNTIME=\$\{1:-(\d+)\}", (ROOT / "docker" / "realtime.sh").read_text())
+    budget = int(m.group(1)) / 1e6
+    ratio = {n: _us(s["cpu_rt_runtime"]) / _us(s["cpu_rt_period"]) for n, s in shares.items()}
+    assert all(0 < r < 1 for r in ratio.values()), ratio
+    total = sum(r * (fleet if n == "vehicle" else 1) for n, r in ratio.items())
+    assert total <= budget + 1e-9, (total, budget)
+
+
 def test_dockerfile_builds_on_any_base_python_slim_by_default():
     text = DOCKERFILE.read_text()
     assert re.search(r"^ARG BASE=python:3\.11-slim$", text, re.M)
