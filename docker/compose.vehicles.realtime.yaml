@@ -4,7 +4,7 @@
 services:
   router:
     cpu_rt_period: 10ms
-    cpu_rt_runtime: 2000us
+    cpu_rt_runtime: 1800us
   vehicle:
     cpu_rt_period: 10ms
-    cpu_rt_runtime: 400us
+    cpu_rt_runtime: 430us
