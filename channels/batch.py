@@ -13,19 +13,16 @@ when they were made, so that a receiver measuring publish-to-use latency sees th
 from __future__ import annotations
 
 import heapq
-import itertools
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from channels.link import degraded, transit
-
-_counter = itertools.count()
+from channels.link import Delayed, counter, degraded, transit
 
 
-class BatchSender:
+class BatchSender(Delayed):
     """Collects ``(id, row)`` pairs over one tick and puts them as one message at :meth:`flush`.
 
     ``build(ids, rows, made_ns)`` makes the payload of rows made at ``made_ns`` (the wall clock,
@@ -34,11 +31,10 @@ class BatchSender:
     ``sent`` and ``dropped`` counters it keeps."""
 
     def __init__(self, publisher: Any, build: Callable[[list[str], list, int], bytes]):
-        self.publisher = publisher
+        super().__init__(publisher)  # heap entries: (due, order, made_ns, id, row, link)
         self.build = build
         self.ids: list[str] = []
         self.rows: list = []
-        self._heap: list[tuple[float, int, int, str, Any, np.ndarray]] = []
         self._made_ns = 0  # when this tick's delayed rows were made (one stamp per tick)
 
     def add(self, vid: str, row: Any, link: np.ndarray, now: float) -> bool:
@@ -57,7 +53,7 @@ class BatchSender:
         else:
             if not self._made_ns:
                 self._made_ns = time.time_ns()
-            heapq.heappush(self._heap, (now + d, next(_counter), self._made_ns, vid, row, link))
+            heapq.heappush(self._heap, (now + d, next(counter), self._made_ns, vid, row, link))
         return True
 
     def flush(self, now: float) -> int:
@@ -81,13 +77,3 @@ class BatchSender:
         for made_ns, (ids, rows) in late.items():
             self.publisher.put(self.build(ids, rows, made_ns))
         return n
-
-    @property
-    def in_flight(self) -> int:
-        return len(self._heap)
-
-    def undeclare(self) -> None:
-        self._heap.clear()
-        und = getattr(self.publisher, "undeclare", None)
-        if und is not None:
-            und()

@@ -50,7 +50,7 @@ def transit(link) -> float:
 
 # ------------------------------------------------------------------- the link on a live channel
 
-_counter = itertools.count()
+counter = itertools.count()  # heap order among equal due times
 
 
 def new_link(seed: int = 0) -> np.ndarray:
@@ -88,12 +88,32 @@ def degraded(link: np.ndarray) -> bool:
     return bool(r["down"] or r["loss"] > 0.0 or r["delay"] > 0.0 or r["jitter"] > 0.0)
 
 
-class LinkedPublisher:
+class Delayed:
+    """What delays on the way to ``publisher`` (anything with ``put(payload)``): a heap of
+    (due time, order, ...) entries the owner's loop flushes, so no thread and no Zenoh call
+    from a callback is needed."""
+
+    def __init__(self, publisher: Any):
+        self.publisher = publisher
+        self._heap: list[tuple] = []
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._heap)
+
+    def undeclare(self) -> None:
+        self._heap.clear()
+        und = getattr(self.publisher, "undeclare", None)
+        if und is not None:
+            und()
+
+
+class LinkedPublisher(Delayed):
     """A publisher whose messages cross a LINK model before they are put on the wire.
 
     It wraps anything with ``put(payload)`` (a Zenoh publisher). Messages with zero delay go out
     at once; delayed ones wait in a heap that the owner's loop flushes with :meth:`pump` (or
-    :meth:`LinkSet.pump`), so no thread and no Zenoh call from a callback is needed.
+    :meth:`LinkSet.pump`).
     """
 
     def __init__(
@@ -102,10 +122,9 @@ class LinkedPublisher:
         link: np.ndarray | None = None,
         clock: Callable[[], float] = time.monotonic,
     ):
-        self.publisher = publisher
+        super().__init__(publisher)
         self.link = link if link is not None else new_link()
         self.clock = clock
-        self._heap: list[tuple[float, int, bytes]] = []
 
     @property
     def sent(self) -> int:
@@ -129,7 +148,7 @@ class LinkedPublisher:
             self.publisher.put(payload)
             return True
         t = (self.clock() if now is None else now) + d
-        heapq.heappush(self._heap, (t, next(_counter), payload))
+        heapq.heappush(self._heap, (t, next(counter), payload))
         return True
 
     def pump(self, now: float | None = None) -> int:
@@ -146,16 +165,6 @@ class LinkedPublisher:
             self.publisher.put(payload)
             n += 1
         return n
-
-    @property
-    def in_flight(self) -> int:
-        return len(self._heap)
-
-    def undeclare(self) -> None:
-        self._heap.clear()
-        und = getattr(self.publisher, "undeclare", None)
-        if und is not None:
-            und()
 
 
 class LinkSet:

@@ -12,9 +12,20 @@ CPU=/sys/fs/cgroup/cpu
 RUNTIME=${1:-950000}
 say() { echo "docker/realtime.sh: $*" >&2; }
 
+case "$RUNTIME" in
+  '' | *[!0-9]*) say "RUNTIME_US must be a whole number of microseconds, not '$RUNTIME'"; exit 2 ;;
+esac
+if [ "$RUNTIME" -gt 950000 ]; then
+  say "RUNTIME_US $RUNTIME is past what the kernel allows real-time groups (950000 of 1000000)"
+  exit 2
+fi
 if [ ! -f "$CPU/cpu.rt_runtime_us" ]; then
   say "no cgroup-v1 real-time group scheduling on this host: nothing to do"
   exit 0
+fi
+if [ "$(id -u)" != 0 ]; then
+  say "needs root: it writes $CPU/docker/cpu.rt_runtime_us"
+  exit 1
 fi
 mkdir -p "$CPU/docker"
 have=$(cat "$CPU/docker/cpu.rt_runtime_us")
