@@ -8,7 +8,9 @@ after ``recovery_frames`` frames, so the offboard controller never flies on a st
 Two frames stamped closer than ``min_frame_dt`` (half the frame interval) update the position
 only: their stamps' difference is then mostly clock jitter (a live mocap service's clock map
 stepping as a quicker truth delivery comes in), and dividing a frame's worth of motion by it
-would read as a velocity many times the vehicle's, enough to judge it out of control.
+would read as a velocity many times the vehicle's, enough to judge it out of control. In the
+restart window such a frame starts the window again (a fresh clock map steps most, right after a
+mocap or router restart), and a repeated stamp is skipped.
 """
 
 from __future__ import annotations
@@ -18,17 +20,29 @@ from vehicle.rotation import euler_to_quat, quat_mul, quat_to_euler
 
 
 @jit
+def _restart(os, frame, t_capture: float) -> None:
+    """Position from this frame, velocity from the next ones."""
+    for i in range(3):
+        os.pos[i] = frame[i]
+        os.vel[i] = 0.0
+        os.p_first[i] = frame[i]
+    os.t_first = t_capture
+    os.n_frames = 1
+
+
+@jit
 def on_frame(os, op, frame, t_capture: float) -> None:
     """Fold in one mocap frame (x, y, z, qw, qx, qy, qz) captured at t_capture."""
     dt = t_capture - os.t_frame
     if not (dt <= op.mocap_timeout) or os.n_frames == 0:
-        # (re)start: position from this frame, velocity from the next ones
-        for i in range(3):
-            os.pos[i] = frame[i]
-            os.vel[i] = 0.0
-            os.p_first[i] = frame[i]
-        os.t_first = t_capture
-        os.n_frames = 1
+        _restart(os, frame, t_capture)
+    elif os.n_frames <= op.recovery_frames and dt < op.min_frame_dt:
+        # in the restart window, a stamp stepped back or closer than half a frame (a fresh clock
+        # map's offset falling as quicker truth deliveries come in) would make the two-point
+        # velocity of a frame's motion over a fraction of its time: the window starts again
+        # here; the same stamp again is the same truth measured twice, with nothing to add
+        if dt != 0.0:
+            _restart(os, frame, t_capture)
     else:
         os.n_frames += 1
         if os.n_frames <= op.recovery_frames:

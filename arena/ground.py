@@ -89,6 +89,7 @@ class Track:
     cmd_link: object = None  # its command and data links' models (channels.link.new_link)
     upd_link: object = None
     lease_pub: object = None
+    t_told: float = math.nan  # the t_stage of the stay on the floor last reported (Ground.stuck)
 
 
 @jit
@@ -305,6 +306,45 @@ class Ground:
 
     def stage(self, vid: str) -> str:
         return stages.STAGES[int(self.gs["stage"][self.tracks[vid].index])]
+
+    def waiting_for(self, tr: Track, t: float) -> str:
+        """Why a vehicle on the floor (WAIT or GROUNDED) is not taken off now: the conditions of
+        arena.stages.supervise it does not meet, in words for the operator ("" if none)."""
+        i = tr.index
+        gs, o = self.gs[i], self.ob[i]
+        ph = int(gs["phase"])
+        why = []
+        if not self.owned[i]:
+            why.append(f"it obeys {tr.owner or 'no one'}, not us")
+        if t - gs["t_heard"] >= self.gp["data_silence"][i]:
+            why.append("not heard")
+        if not self.mocap_ok(i, t):
+            age = t - o["t_frame_rx"]
+            last = f"the last {age:.1f} s ago" if math.isfinite(age) else "none yet"
+            why.append(f"not seen by mocap ({int(o['n_frames'])} frames, {last})")
+        if ph not in (stages.IDLE, stages.MOTORS_OFF):
+            why.append(f"phase {PHASES[ph] if ph >= 0 else 'unknown'}")
+        elif o["pos"][2] >= 0.15 and (gs["stage"] == stages.GROUNDED or ph != stages.IDLE):
+            why.append(f"not on the floor (z {o['pos'][2]:.2f} m)")
+        if gs["calibrating"]:
+            why.append("calibrating")
+        if not stages.inside(self.gp[i], o):
+            x, y, z = o["pos"]
+            why.append(f"outside the arena volume (at {x:+.2f}, {y:+.2f}, {z:+.2f})")
+        return ", ".join(why)
+
+    def stuck(self, t: float, after: float) -> list[tuple[Track, str]]:
+        """The present vehicles on the floor (WAIT, GROUNDED) for more than ``after`` s and what
+        each waits for (:meth:`waiting_for`); each stay is reported once."""
+        out = []
+        for tr in self.by_index:
+            gs = self.gs[tr.index]
+            if not tr.present or gs["stage"] not in (stages.WAIT, stages.GROUNDED):
+                continue
+            if t - gs["t_stage"] > after and gs["t_stage"] != tr.t_told:
+                tr.t_told = float(gs["t_stage"])
+                out.append((tr, self.waiting_for(tr, t) or "its next pass"))
+        return out
 
     def mocap_ok(self, i: int, t: float) -> bool:
         o = self.ob[i]

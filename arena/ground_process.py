@@ -41,6 +41,7 @@ from channels.runtime import Pacer, SignalStop, freeze_gc, realtime, rt_priority
 TICK = 0.002  # s
 STAGES_EVERY = 4  # ticks: the stage machine at 125 Hz is plenty (its timeouts are >= 0.5 s)
 FRAMES_PER_TICK = 4096
+STUCK_AFTER = 10.0  # s on the floor, not taken off: say what it waits for (once per stay)
 
 
 def update_row(seq: int, u: list[float]) -> tuple:
@@ -241,6 +242,10 @@ def run(
                             flush=True,
                         )
                     losses[tr.vid] = lost
+                if k % 500 == 1:
+                    for tr, why in g.stuck(t, STUCK_AFTER):
+                        print(f"arena offboard {gid}: {tr.vid} waits on the floor: {why}",
+                              file=log, flush=True)  # fmt: skip
             while (s := tels.try_recv()) is not None:
                 try:
                     source = keys.parse_batch(s.key_expr, arena)[0]

@@ -65,7 +65,9 @@ class Dashboard:
         self.server = None
         self.scene: ArenaScene | None = None
         self.panels: Panels | None = None
-        # measured: scene frames pushed per second, loop work per frame, drained samples
+        # measured: passes of the render loop, scene frames pushed (only while a browser is on
+        # the page) and per second, loop work per pass, drained samples
+        self.passes = 0
         self.frames = 0
         self.fps = 0.0
         self.work_ms = 0.0
@@ -293,26 +295,32 @@ class Dashboard:
                         break
                     fn()
                 self.drain(t0)
-                trails = t0 - last_trail >= 1.0 / self.trail_rate
-                with self.server.atomic():
-                    self.scene.update(self.fleet, t0, trails=trails)
-                if trails:
-                    last_trail = t0
-                # panels at panel_rate, and at once when any vehicle changes phase (an emergency
-                # must not wait for the next tick)
-                phases = self.fleet.phases()
-                if phases != last_phases or t0 - last_panel >= 1.0 / self.panel_rate:
-                    last_panel, last_phases = t0, phases
-                    self.panels.update(t0)
-                self.server.flush()
+                # no browser on the page: nothing to draw for (a client that connects gets the
+                # scene as last pushed, brought up to date by the next frame)
+                watched = bool(self.server.get_clients())
+                if watched:
+                    trails = t0 - last_trail >= 1.0 / self.trail_rate
+                    with self.server.atomic():
+                        self.scene.update(self.fleet, t0, trails=trails)
+                    if trails:
+                        last_trail = t0
+                    # panels at panel_rate, and at once when any vehicle changes phase (an
+                    # emergency must not wait for the next tick)
+                    phases = self.fleet.phases()
+                    if phases != last_phases or t0 - last_panel >= 1.0 / self.panel_rate:
+                        last_panel, last_phases = t0, phases
+                        self.panels.update(t0)
+                    self.server.flush()
             except Exception as exc:  # a bad frame must not kill the dashboard
+                watched = False
                 if not self._stop.is_set():
                     self._error(f"render loop: {type(exc).__name__}: {exc}")
                     import traceback
 
                     traceback.print_exc()
-            self.frames += 1
-            win_n += 1
+            self.passes += 1
+            self.frames += watched
+            win_n += watched
             t1 = time.monotonic()
             self.work_ms = 0.9 * self.work_ms + 0.1 * (t1 - t0) * 1e3
             if t1 - win_t >= 1.0:

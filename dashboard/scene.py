@@ -290,8 +290,16 @@ class ArenaScene:
         def _(ev) -> None:
             i = ev.instance_index
             now = ids()
-            if i is not None and 0 <= i < len(now) and self.on_select is not None:
+            if self.on_select is None:
+                return
+            if i is not None and 0 <= i < len(now):
                 self.on_select(now[i])
+            elif i is None and ev.ray_origin is not None and ev.ray_direction is not None:
+                # viser 1.1.1's client reports no instance when its hover outline (a child of
+                # the mesh, left at the last hovered pose) is the nearest hit: pick from the ray
+                vid = pick(ev.ray_origin, ev.ray_direction, self._drawn_ids, self._drawn_pos)
+                if vid is not None:
+                    self.on_select(vid)
 
     def _rebuild_lost(self, fleet: st.FleetState, lost: list[str]) -> None:
         """The lost set changed: one translucent batched node at their last known poses, updated

@@ -9,8 +9,10 @@ after a failure. :data:`REASON` is why these tests cannot run here (None: they c
 
 from __future__ import annotations
 
+import collections
 import importlib.metadata
 import io
+import math
 import os
 import shutil
 import subprocess
@@ -89,6 +91,7 @@ def realtime_budget() -> None:
 
 
 NICE = ["nice", "-n", "19"]
+TRACK = 1800  # telemetry kept per vehicle for a failure message: 60 s at 30 Hz
 """The Compose client, run by the tests at the lowest priority: Compose v1 is a Python program
 that spends seconds of CPU on each call (an `exec` takes about 4 s), and where the containers get
 no real time it would take that CPU from the fleet (docs/live.md#docker). A user's `docker compose
@@ -130,6 +133,7 @@ class Project:
         self.tel: dict[str, msg.Telemetry] = {}
         self.alive: set[str] = set()
         self.gone: dict[str, float] = {}  # vehicle id -> monotonic time its token went
+        self.track: dict[str, collections.deque] = {}  # vehicle id -> its latest telemetry
         self._lock = threading.Lock()
         self._handles: list = []
 
@@ -218,6 +222,7 @@ class Project:
                 return
             with self._lock:
                 self.tel[t.id] = t
+                self.track.setdefault(t.id, collections.deque(maxlen=TRACK)).append(t)
 
         def on_alive(s: zenoh.Sample) -> None:
             try:
@@ -256,6 +261,34 @@ class Project:
         with self._lock:
             return self.tel[vid].t
 
+    def tracks_of_the_grounded(self) -> str:
+        """For a failure message: the last TRACK telemetry of each vehicle not in offboard
+        flight, at 2 Hz (its estimate, phase and link ages), to see how it came down."""
+        out = []
+        with self._lock:
+            tracks = {v: list(d) for v, d in self.track.items() if d[-1].phase != "offboard"}
+        for vid, samples in sorted(tracks.items()):
+            out.append(f"\n{vid}:")
+            t_next = -math.inf
+            for x in samples:
+                if x.t < t_next and x is not samples[-1]:
+                    continue
+                t_next = x.t + 0.5
+                out.append(
+                    f"\n  {x.t:8.2f} {x.phase}/{x.reason} ({x.x:+.2f}, {x.y:+.2f}, {x.z:+.2f}) "
+                    f"v ({x.vx:+.2f}, {x.vy:+.2f}, {x.vz:+.2f}) cmd {x.cmd_age:.2f} s "
+                    f"upd {x.update_age:.2f} s mocap {int(x.mocap_ok)}"
+                )
+        return "".join(out)
+
+    def ground_says(self) -> str:
+        """The ground station's last words on vehicles it does not fly (out of control, or
+        waiting on the floor and for what), for a failure message ("" in a project without
+        one)."""
+        logs = self.compose("logs", "--no-color", "--tail", "400", "offboard", check=False)
+        said = [ln for ln in logs.splitlines() if "waits on the floor" in ln or "out of" in ln]
+        return "".join(f"\n{ln}" for ln in said[-12:])
+
     def wait(self, pred, timeout: float, what: str, details=None) -> float:
         t0 = time.monotonic()
         while not pred():
@@ -263,6 +296,7 @@ class Project:
                 with self._lock:
                     seen = {v: (t.phase, t.reason, round(t.z, 2)) for v, t in self.tel.items()}
                 more = "" if details is None else f"\n{details()}"
+                more += self.ground_says() + self.tracks_of_the_grounded()
                 raise AssertionError(
                     f"timed out after {timeout} s waiting for {what}: {seen}{more}"
                 )

@@ -56,6 +56,41 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+class Viewer:
+    """A viser client on the dashboard at ``port``, as a browser's page opens one: its websocket,
+    whose messages a thread reads and counts. The dashboard draws only while one is connected."""
+
+    def __init__(self, port: int):
+        import msgspec
+        import viser
+        from viser._messages import ViewerCameraMessage
+        from websockets.sync.client import connect
+
+        self.ws = connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+        )
+        # the server counts a client connected from its first camera pose, as a page sends it
+        camera = ViewerCameraMessage(
+            wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, -10.0, 5.0), fov=1.3, near=0.01, far=100.0,
+            image_height=800, image_width=1280, look_at=(0.0, 0.0, 1.0), up_direction=(0, 0, 1.0),
+        )  # fmt: skip
+        self.ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+        self.received = 0
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            for _ in self.ws:
+                self.received += 1
+        except Exception:
+            pass  # closed
+
+    def close(self) -> None:
+        self.ws.close()
+        self._thread.join(5)
+
+
 class ArenaUp:
     """`python -m arena up --vehicles N ...` on a free router port, as a user runs it, with its
     own state directory; ``flying`` is set once it reports every vehicle in offboard flight.

@@ -387,3 +387,33 @@ def test_a_click_is_picked_from_its_ray_nearest_the_camera():
     assert pick(o, (1.0, 0.0, 0.0), ids, pos) == "v01"
     assert pick(o, (-1.0, 0.0, 0.0), ids, pos) is None  # behind the camera
     assert pick(o, (1.0, 0.0, 0.0), [], np.zeros((0, 3))) is None
+
+
+def test_a_click_on_the_fleet_mesh_without_an_instance_is_picked_from_its_ray():
+    """viser 1.1.1's client sends a node click with no instance index when its hover outline
+    (left at the last hovered pose) is the nearest hit: the click still selects the vehicle its
+    ray passes, and one with an instance index selects that instance's vehicle."""
+    from types import SimpleNamespace
+
+    import viser
+
+    from dashboard.scene import ArenaScene
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    chosen = []
+    try:
+        scene = ArenaScene(server, on_select=chosen.append)
+        scene.update(flying_pair(), 0.5)
+        [entry] = scene._body._impl.click_cb
+        v02 = np.asarray(scene._drawn_pos[scene._drawn_ids.index("v02")], dtype=float)
+        above = tuple(v02 + (0.0, 0.0, 5.0))  # looking straight down on v02
+        ev = SimpleNamespace(instance_index=None, ray_origin=above, ray_direction=(0, 0, -1.0))
+        entry.callback(ev)
+        assert chosen == ["v02"]
+        entry.callback(SimpleNamespace(instance_index=0, ray_origin=None, ray_direction=None))
+        assert chosen == ["v02", "v01"]
+        away = SimpleNamespace(instance_index=None, ray_origin=above, ray_direction=(0, 0, 1.0))
+        entry.callback(away)  # a ray that passes no vehicle selects nothing
+        assert chosen == ["v02", "v01"]
+    finally:
+        server.stop()

@@ -15,7 +15,7 @@ import time
 
 import msgspec
 import pytest
-from live_helpers import ARENA, ROOT, LiveArena, free_port, wait_for
+from live_helpers import ARENA, ROOT, LiveArena, Viewer, free_port, wait_for
 
 from channels import faults, keys
 from channels import messages as msg
@@ -184,16 +184,22 @@ def test_hostile_faults_are_refused_and_the_dashboard_keeps_rendering(tmp_path):
     """Item by item, with an operator's valid credential: a kill with no target on a key that
     names neither its kind nor a vehicle, a fault from the year 10^292, 20 000 valid faults in a
     burst, and an occlusion of a vehicle that does not exist. No vehicle leaves offboard flight;
-    the services and an in-process dashboard refuse and count them; the dashboard renders on."""
+    the services and an in-process dashboard refuse and count them; the dashboard renders on for
+    its viewer (and draws nothing while it has none)."""
     from dashboard.app import Dashboard
 
     arena = LiveArena(tmp_path)
-    dash = None
+    dash = viewer = None
     try:
         ids = arena.start_fleet(2, "hover")
         arena.wait(lambda: arena.all_flying(ids), 120.0, "fleet flying")
         dash = Dashboard(arena.session_as("operator"), arena.arena, port=free_port()).start()
         wait_for(lambda: {"vehicle/v01", "vehicle/v02"} <= dash.alive, 30.0, "dashboard fleet")
+        passes = dash.passes
+        wait_for(lambda: dash.passes > passes + 30, 30.0, "the dashboard's loop running")
+        assert dash.frames == 0  # no browser on the page: nothing drawn
+        viewer = Viewer(dash.port)
+        wait_for(lambda: dash.frames > 30 and viewer.received > 30, 30.0, "frames for a viewer")
         since = {v: arena.clock(v) for v in ids}
         op = arena.writer(keys.fault(arena.arena, "kill", "v01"))  # an operator's session
         raw = dict(type="fault", kind="kill", target="", id="k1", t=time.time(), schema=2)
@@ -222,6 +228,8 @@ def test_hostile_faults_are_refused_and_the_dashboard_keeps_rendering(tmp_path):
         assert ("kill", "") not in logged and ("occlusion", "v09") not in logged, logged
         assert not any(f.kind in ("kill", "occlusion") for f in dash.table.active())
     finally:
+        if viewer is not None:
+            viewer.close()
         if dash is not None:
             dash.stop()
         arena.close()

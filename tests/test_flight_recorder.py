@@ -14,7 +14,7 @@ import time
 import jsonschema
 import msgspec
 import pytest
-from live_helpers import ROOT, ArenaUp, free_port, wait_for
+from live_helpers import ROOT, ArenaUp, Viewer, free_port, wait_for
 from mcap.reader import make_reader
 
 from arena.launcher import ARENA
@@ -329,6 +329,7 @@ def test_the_replay_bar_controls_pause_seek_and_rate(tmp_path):
         from dashboard.app import Dashboard
 
         dash = Dashboard(arena.session_as("operator"), "replay-fma", port=free_port()).start()
+        viewer = Viewer(dash.port)  # the bar is drawn for a page that watches
         try:
             assert dash.panels.replay_bar is not None
             wait_for(lambda: dash.replay_state is not None, 10, "the dashboard hears the replay")
@@ -338,6 +339,7 @@ def test_the_replay_bar_controls_pause_seek_and_rate(tmp_path):
             wait_for(lambda: dash.replay_state.paused, 10, "paused from the dashboard")
             wait_for(lambda: "paused" in dash.panels.replay_info.content, 10, "bar says paused")
         finally:
+            viewer.close()
             dash.stop()
         for sub in subs:
             sub.undeclare()

@@ -304,6 +304,30 @@ def test_a_stepping_clock_map_does_not_read_as_a_racing_vehicle() -> None:
     assert ob["vel"][0] == pytest.approx(1.0, abs=0.05)
 
 
+@pytest.mark.parametrize(
+    "offsets", [(0.030, 0.026), (0.010, 0.004, 0.001), (0.030, 0.030)], ids=["step", "fall", "same"]
+)
+def test_a_fresh_clock_map_does_not_read_as_a_racing_vehicle(offsets) -> None:
+    """Right after a mocap or router restart a clock map's offset falls as quicker truth
+    deliveries come in (here by up to 30 ms in the first frames), so the restart window's stamps
+    step back or crowd together. Its two-point velocity must not make 5-10 m/s of a vehicle
+    moving at 1 m/s: no estimate beyond 1.3 m/s, and within 0.1 m/s once mocap is trusted."""
+    import numpy as np
+
+    from arena import estimator, offboard
+
+    ob, op = offboard.OFFBOARD_STATE.new(1)[0], offboard.OFFBOARD_PARAMS.new(1)[0]
+    frame = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    for k in range(60):  # 1 m/s along x, a frame every 5 ms
+        frame[0] = 0.005 * k
+        off = offsets[k] if k < len(offsets) else 0.0
+        estimator.on_frame(ob, op, frame, 10.0 + 0.005 * k + off)
+        assert abs(ob["vel"][0]) <= 1.3, (k, ob["vel"][0])
+        if ob["n_frames"] > op["recovery_frames"]:  # recovered: mocap trusted again
+            assert ob["vel"][0] == pytest.approx(1.0, abs=0.1), k
+    assert ob["n_frames"] > 40  # one window restart at most
+
+
 def test_batch_capture_times_are_validated_and_optional() -> None:
     rows = [(0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0)] * 2
     good = msg.MocapBatch(t=1.0, ids=IDS, seqs=[1, 2], rows=rows, ts=[0.99, 0.995])

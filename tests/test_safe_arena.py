@@ -196,6 +196,8 @@ class Station:
         self.pos = np.array([-3.0, -3.0, 0.0])
         self.goal = self.pos.copy()
         self.speed = 0.5
+        self.seen = True  # mocap sees it: a frame every step
+        self.owner = self.g.owner  # whose lease it reports
         self.stages: list[tuple[float, str]] = []
 
     def run(self, seconds: float, phase: str | None = None, reason: str = "none") -> list:
@@ -209,9 +211,9 @@ class Station:
             step = self.speed * 0.005
             self.pos = self.goal.copy() if n <= step else self.pos + d * (step / n)
             self.frames[0] = (self.tr.index, t, *self.pos, 1.0, 0.0, 0.0, 0.0)
-            self.g.ingest(self.frames, 1, t, self.upd, self.due)
+            self.g.ingest(self.frames, int(self.seen), t, self.upd, self.due)
             if phase is not None:
-                self.g.heard("v01", phase, reason, t, owner=self.g.owner)
+                self.g.heard("v01", phase, reason, t, owner=self.owner)
             self.g.update_stages(t)
             st = self.g.stage("v01")
             if not self.stages or self.stages[-1][1] != st:
@@ -329,6 +331,32 @@ def test_a_vehicle_met_on_the_floor_with_its_motors_cut_is_taken_off():
     s = Station()
     s.run(0.3, "motors_off", "gate_angle")
     assert s.stage() == "takeoff"
+
+
+def test_a_vehicle_left_on_the_floor_is_reported_once_with_what_it_waits_for():
+    """The operator's answer to "why does v01 not take off?": after 10 s on the floor the ground
+    station names every condition it waits for, once per stay."""
+    s = Station()
+    s.seen = False
+    s.run(11.0, "idle", "calibrating")
+    [(tr, why)] = s.g.stuck(s.t, 10.0)
+    assert tr.vid == "v01" and s.stage() == "wait"
+    assert "not seen by mocap (0 frames, none yet)" in why and "calibrating" in why, why
+    assert "not heard" not in why and "obeys" not in why, why
+    assert s.g.stuck(s.t + 5.0, 10.0) == []  # said once
+    s.owner = "ground-2"
+    s.run(0.1, "idle")
+    s.g.remove("v01", s.t)  # its token goes and comes back: a new stay on the floor
+    s.g.add("v01", s.t)
+    s.run(10.5)
+    [(_, why)] = s.g.stuck(s.t, 10.0)
+    assert why.startswith(
+        "it obeys ground-2, not us, not heard, not seen by mocap (0 frames, none yet)"
+    ), why
+    s.seen = True
+    s.owner = s.g.owner
+    s.run(0.3, "idle")
+    assert s.stage() == "takeoff" and s.g.stuck(s.t + 20.0, 10.0) == []
 
 
 def test_ground_stage_machine_does_not_take_over_out_of_the_volume():
