@@ -251,6 +251,22 @@ class Project:
                 v in self.tel and self.tel[v].phase == "offboard" and self.tel[v].z > z for v in ids
             )
 
+    def settled(self, ids, hold: float = 3.0):
+        """A predicate for :meth:`wait`: ``ids`` have been in offboard flight without a break
+        for ``hold`` s, so a fleet caught just as its fail-safe hands control back (and about to
+        fly off) does not pass for one flying again."""
+        since = [math.inf]
+
+        def pred() -> bool:
+            now = time.monotonic()
+            if not self.flying(ids):
+                since[0] = math.inf
+                return False
+            since[0] = min(since[0], now)
+            return now - since[0] >= hold
+
+        return pred
+
     def entered(self, vid: str, phase: str, since: float) -> list[msg.Transition]:
         """vid's transitions into ``phase`` after its own time ``since``."""
         with self._lock:

@@ -47,7 +47,7 @@ def demo(tmp_path_factory):
 def test_a_crashed_service_puts_the_fleet_in_the_fail_safe_and_its_restart_flies_it_again(
     demo, service, reason
 ):
-    demo.wait(lambda: demo.flying(IDS), 90, "the fleet flying")
+    demo.wait(demo.settled(IDS), 90, "the fleet flying")
     since = {v: demo.clock(v) for v in IDS}
     restarts = int(demo.inspect(demo.container(service), "{{.RestartCount}}"))
     demo.crash(service)
@@ -70,7 +70,7 @@ def test_a_crashed_service_puts_the_fleet_in_the_fail_safe_and_its_restart_flies
         f"every vehicle's {why}",
         lambda: {v: demo.tel[v].transitions for v in IDS},
     )
-    demo.wait(lambda: demo.flying(IDS), 120, f"the fleet flying again after the {service}")
+    demo.wait(demo.settled(IDS), 120, f"the fleet flying again after the {service}")
 
 
 def test_a_killed_vehicle_container_is_lost_at_once_and_up_brings_it_back(demo):
