@@ -279,7 +279,8 @@ class Project:
 
     def tracks_of_the_grounded(self) -> str:
         """For a failure message: the last TRACK telemetry of each vehicle not in offboard
-        flight, at 2 Hz (its estimate, phase and link ages), to see how it came down."""
+        flight, at 2 Hz (its estimate: position, yawed-frame velocity, roll, pitch, yaw; its phase
+        and link ages), to see how it came down."""
         out = []
         with self._lock:
             tracks = {v: list(d) for v, d in self.track.items() if d[-1].phase != "offboard"}
@@ -292,7 +293,8 @@ class Project:
                 t_next = x.t + 0.5
                 out.append(
                     f"\n  {x.t:8.2f} {x.phase}/{x.reason} ({x.x:+.2f}, {x.y:+.2f}, {x.z:+.2f}) "
-                    f"v ({x.vx:+.2f}, {x.vy:+.2f}, {x.vz:+.2f}) cmd {x.cmd_age:.2f} s "
+                    f"v ({x.vx:+.2f}, {x.vy:+.2f}, {x.vz:+.2f}) att ({x.phi:+.2f}, {x.theta:+.2f}, "
+                    f"{x.psi:+.2f}) cmd {x.cmd_age:.2f} s "
                     f"upd {x.update_age:.2f} s mocap {int(x.mocap_ok)}"
                 )
         return "".join(out)
