@@ -17,10 +17,11 @@ fleet can tell. The real topology of ``arena up --vehicles 50`` (router, mocap, 
 vehicles packed as arena up packs them, each a process of its own) flies circles on loopback, and
 the fleet's own health is measured from its telemetry, as bench/bench_fleet.py reads it, in phases:
 ``none`` (no dashboard), ``dashboard`` (the dashboard attached, in a process of its own as arena up
-runs it), ``browser`` (the same plus a headless Chromium on the page), and ``none`` again (so a
-drift of the shared machine's load shows). Per phase: late steps of the 800 Hz vehicle loops (max
-and median over vehicles, and over all steps), command latency p50 / p99, vehicles in offboard
-flight, the dashboard's scene rate and CPU, Chromium's CPU, the whole machine's busy share and load.
+runs it; with no page on it, it takes in the fleet but draws nothing), ``browser`` (the same
+plus a headless Chromium on the page), and ``none`` again (so a drift of the shared machine's
+load shows). Per phase: late steps of the 800 Hz vehicle loops (max and median over vehicles, and
+over all steps), command latency p50 / p99, vehicles in offboard flight, the dashboard's scene
+rate and CPU, Chromium's CPU, the whole machine's busy share and load.
 Phase ``record`` is ``browser`` with `arena record` running too (its CPU in ``rec cpu``).
 
     .venv/bin/python bench/bench_dashboard.py --live [--vehicles 50] [--seconds 15]
@@ -387,7 +388,11 @@ def main() -> None:
     ap.add_argument("--truth-hz", type=float, default=200.0)
     ap.add_argument("--rate", type=float, default=30.0, help="dashboard scene rate, Hz")
     ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--no-browser", action="store_true")
+    ap.add_argument(
+        "--no-browser",
+        action="store_true",
+        help="no page on the dashboard: it then draws nothing (its intake alone is measured)",
+    )
     ap.add_argument("--screenshot", metavar="PNG", help="save the page at the end")
     ap.add_argument("--live", action="store_true", help="the real fleet's health, in phases")
     ap.add_argument("--phases", default="none,dashboard,browser,none", help="with --live")

@@ -91,11 +91,11 @@ def realtime_budget() -> None:
 
 
 NICE = ["nice", "-n", "19"]
-TRACK = 7200  # telemetry kept per vehicle for a failure message: 240 s at 30 Hz
 """The Compose client, run by the tests at the lowest priority: Compose v1 is a Python program
 that spends seconds of CPU on each call (an `exec` takes about 4 s), and where the containers get
 no real time it would take that CPU from the fleet (docs/live.md#docker). A user's `docker compose
 exec` costs the same; Compose v2 (a Go plugin) much less."""
+TRACK = 7200  # telemetry kept per vehicle for a failure message: 240 s at 30 Hz
 
 _built: list[float] = []
 
